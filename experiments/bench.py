@@ -1,0 +1,159 @@
+"""Speed measurements against racetrackgym or the bare cost of the work, in one run.
+
+``python -m experiments.bench env|dsmc|train|esr [--out DIR]`` prints the figures and their
+ratios and writes them as JSON (``DIR/bench-NAME.json``). Times are medians of repeats:
+the machines are shared and noisy. Not a test: nothing here asserts a speed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from racetrack_jax import EnvParams, Racetrack, load_track
+
+
+def median_time(fn: Callable[[], object], repeats: int) -> tuple[float, list[float]]:
+    """Median wall time of ``fn()`` (which must block until its work is done)."""
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times), times
+
+
+def reference_env(map_name: str, noise_prob: float):
+    """racetrackgym's own simulator (its noise on when noise_prob > 0)."""
+    from racetrackgym.argument_parser import RacetrackParser
+    from racetrackgym.environment import Environment
+
+    args = [map_name] + (["-n", "-np", str(noise_prob)] if noise_prob > 0 else [])
+    return Environment(RacetrackParser().parse_args(args))
+
+
+def reference_steps_per_second(map_name: str, noise_prob: float, seconds: float, max_steps: int) -> float:
+    """racetrackgym stepped one state at a time with random actions; restarts when done."""
+    env = reference_env(map_name, noise_prob)
+    rng = np.random.default_rng(0)
+    env.reset()
+    steps, t, start = 0, 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        _, _, done = env.step(int(rng.integers(9)))
+        steps, t = steps + 1, t + 1
+        if done or t >= max_steps:
+            env.reset()
+            t = 0
+    return steps / (time.perf_counter() - start)
+
+
+def bench_env(args) -> dict:
+    """65,536 vmapped episodes, random actions, restarts in place, vs racetrackgym."""
+    env = Racetrack(load_track(args.map))
+    params = EnvParams(noise_prob=args.noise)
+    batch, horizon = args.batch, args.horizon
+
+    def block(state, key):
+        def body(carry, key):
+            state, checksum = carry
+            k_act, k_noise, k_reset = jax.random.split(key, 3)
+            actions = jnp.floor(jax.random.uniform(k_act, (batch,)) * 9).astype(jnp.int32)
+            noisy = env.sample_noise(k_noise, params, (batch,))
+            obs, state, _, done, _ = env.step_with_noise(state, actions, noisy, params)
+            _, fresh = env.reset_to(
+                env.sample_start_pos(k_reset, params, (batch,)), jnp.zeros((batch, 2), jnp.int32)
+            )
+            state = jax.tree.map(
+                lambda f, s: jnp.where(done.reshape((-1,) + (1,) * (s.ndim - 1)), f, s), fresh, state
+            )
+            # every slot steps a live episode each step; the checksum keeps the observations alive
+            return (state, checksum + obs.sum()), done.sum()
+
+        return jax.lax.scan(body, (state, jnp.float32(0)), jax.random.split(key, horizon))
+
+    run = jax.jit(block)
+    _, state = env.reset_to(
+        env.sample_start_pos(jax.random.key(0), params, (batch,)), jnp.zeros((batch, 2), jnp.int32)
+    )
+    carry, _ = jax.block_until_ready(run(state, jax.random.key(1)))  # compile
+    keys = iter(jax.random.split(jax.random.key(2), args.repeats))
+    holder = {"carry": carry}
+
+    def once():
+        holder["carry"], ended = jax.block_until_ready(run(holder["carry"][0], next(keys)))
+        holder["ended"] = int(ended.sum())
+
+    seconds, times = median_time(once, args.repeats)
+    ours = batch * horizon / seconds
+    ref = reference_steps_per_second(args.map, args.noise, args.seconds, max_steps=params.max_steps)
+    return {
+        "map": args.map,
+        "noise_prob": args.noise,
+        "batch": batch,
+        "steps_per_block": horizon,
+        "jax_steps_per_second": ours,
+        "jax_block_seconds": times,
+        "episodes_ended_last_block": holder["ended"],
+        "racetrackgym_steps_per_second": ref,
+        "ratio": ours / ref,
+    }
+
+
+BENCHES = {"env": bench_env}
+
+
+def parse_args(argv):
+    parser = argparse.ArgumentParser(prog="python -m experiments.bench", description=__doc__)
+    parser.add_argument("name", choices=sorted(BENCHES), help="which measurement to run")
+    parser.add_argument("--out", type=Path, default=Path("bench-results"), help="folder for the JSON results")
+    parser.add_argument("--map", default="maze", help="racetrackgym map name (default maze)")
+    parser.add_argument("--noise", type=float, default=0.25, help="noise probability (default 0.25)")
+    parser.add_argument("--batch", type=int, default=65_536, help="env: episodes stepped at once")
+    parser.add_argument("--horizon", type=int, default=100, help="env: steps per jitted block")
+    parser.add_argument("--repeats", type=int, default=7, help="timed repeats; the median is reported")
+    parser.add_argument(
+        "--seconds", type=float, default=5.0, help="time given to the reference implementation"
+    )
+    args = parser.parse_args(argv)
+    for name in ("batch", "horizon", "repeats"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name} must be at least 1")
+    if not 0.0 <= args.noise <= 1.0:
+        parser.error("--noise must lie in [0, 1]")
+    if args.seconds <= 0:
+        parser.error("--seconds must be positive")
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(sys.argv[1:] if argv is None else argv)
+    result = BENCHES[args.name](args)
+    result["machine"] = {
+        "platform": platform.platform(),
+        "devices": [str(d) for d in jax.devices()],
+        "jax": jax.__version__,
+    }
+    for key, value in result.items():
+        if not isinstance(value, list | dict):
+            print(f"{key:>32}: {value:,.4g}" if isinstance(value, float) else f"{key:>32}: {value}")
+    args.out.mkdir(parents=True, exist_ok=True)
+    path = args.out / f"bench-{args.name}.json"
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(result, indent=2))
+    tmp.replace(path)
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,217 @@
+"""Racetrack maps: parsing, map lookup and the per-cell observation features.
+
+The format and the features are racetrackgym 0.3.0's (``racetrackgym/parser.py`` and
+``Map.init_distances``): a ``dim: H W`` header, then H rows of W cells, ``.`` free,
+``s`` start, ``g`` goal, ``x`` wall. racetrackgym also ships maps with ``i`` cells, which
+its simulator treats as ordinary free (drivable, non-terminal) cells; so do we.
+Coordinates are (row, col), as in racetrackgym.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import importlib.metadata
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+
+FREE, START, GOAL, WALL = 0, 1, 2, 3
+_CELL_CODES = {".": FREE, "i": FREE, "s": START, "g": GOAL, "x": WALL}
+
+# Wall-distance directions, racetrackgym's order (Map.calculate_wall_distances).
+WALL_DIRECTIONS = np.array(
+    [(-1, -1), (0, -1), (1, -1), (-1, 0), (1, 0), (-1, 1), (0, 1), (1, 1)], dtype=np.int32
+)
+N_FEATURES = 11
+
+
+class TrackError(ValueError):
+    """A track file or name that cannot be used; the message names the file, line and column."""
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Track:
+    """A parsed map. Static: hashable by content, so it can key jit caches.
+
+    Attributes:
+        name: map name (file stem) for display and records.
+        grid: int8[H, W] cell codes FREE / START / GOAL / WALL.
+        features: int32[H, W, 11] racetrackgym's features per cell (8 wall distances,
+            then dx, dy, |dx| + |dy| to the nearest goal cell); zero on goal and wall cells.
+    """
+
+    name: str
+    grid: np.ndarray
+    features: np.ndarray
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.grid.shape
+
+    @cached_property
+    def digest(self) -> str:
+        """SHA-1 of the cell grid: identifies the map's content."""
+        return hashlib.sha1(self.grid.tobytes() + str(self.grid.shape).encode()).hexdigest()
+
+    def __hash__(self) -> int:
+        return hash(self.digest)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Track) and self.digest == other.digest
+
+    def cells(self, *codes: int) -> np.ndarray:
+        """int32[N, 2] (row, col) of cells with one of ``codes``, in row-major order."""
+        return np.argwhere(np.isin(self.grid, codes)).astype(np.int32)
+
+    @cached_property
+    def start_cells(self) -> np.ndarray:
+        return self.cells(START)
+
+    @cached_property
+    def goal_cells(self) -> np.ndarray:
+        return self.cells(GOAL)
+
+    @cached_property
+    def free_cells(self) -> np.ndarray:
+        """Non-terminal cells (free and start): racetrackgym's random-start cells."""
+        return self.cells(FREE, START)
+
+    @cached_property
+    def max_speed(self) -> tuple[int, int]:
+        """Largest |velocity| per axis of any non-terminal state reachable from rest.
+
+        After its velocity on an axis last was 0, a car at speed k on that axis has moved
+        at least 1 + 2 + ... + k = k(k+1)/2 cells along it, and it still stands on the map,
+        so k(k+1)/2 <= extent - 1.
+        """
+        return tuple(_largest_triangular_root(extent - 1) for extent in self.grid.shape)
+
+
+def _largest_triangular_root(room: int) -> int:
+    k = 0
+    while (k + 1) * (k + 2) // 2 <= room:
+        k += 1
+    return k
+
+
+def map_directory() -> Path:
+    """The ``maps`` folder inside the installed racetrackgym distribution (not imported)."""
+    try:
+        dist = importlib.metadata.distribution("racetrackgym")
+    except importlib.metadata.PackageNotFoundError as err:
+        raise TrackError("racetrackgym is not installed; it ships the named maps") from err
+    for file in dist.files or ():
+        parts = Path(str(file)).parts
+        if len(parts) >= 2 and parts[:2] == ("racetrackgym", "maps"):
+            return Path(str(dist.locate_file(Path("racetrackgym") / "maps")))
+    raise TrackError("the installed racetrackgym distribution has no maps folder")
+
+
+def shipped_maps() -> dict[str, Path]:
+    """Every ``.track`` file shipped with racetrackgym, by name (templates excluded)."""
+    root = map_directory()
+    maps = {}
+    for path in sorted(root.rglob("*.track")):
+        if "templates" not in path.relative_to(root).parts:
+            maps.setdefault(path.stem, path)
+    return maps
+
+
+def resolve_track_path(name_or_path: str | Path) -> Path:
+    """A path to an existing file, or a racetrackgym map name (``maze``, ``river-deadend``...)."""
+    path = Path(name_or_path)
+    if path.suffix == ".track" or path.exists() or len(path.parts) > 1:
+        if not path.is_file():
+            raise TrackError(f"{path}: no such track file")
+        return path
+    maps = shipped_maps()
+    name = path.name
+    if name not in maps:
+        raise TrackError(f"unknown map {name!r}; racetrackgym ships: {', '.join(sorted(maps))}")
+    return maps[name]
+
+
+def load_track(name_or_path: str | Path, *, surround_with_walls: bool = False) -> Track:
+    """Parse a ``.track`` file, by path or by racetrackgym map name, into a ``Track``."""
+    path = resolve_track_path(name_or_path)
+    grid = parse_track_text(path.read_text(), source=str(path))
+    if surround_with_walls:
+        grid = np.pad(grid, 1, constant_values=WALL)
+    return Track(name=path.stem, grid=grid, features=compute_features(grid))
+
+
+def parse_track_text(text: str, *, source: str = "<string>") -> np.ndarray:
+    """The int8[H, W] cell grid of a track file's text; raises TrackError on bad input."""
+    lines = text.splitlines()
+    header = lines[0].split() if lines else []
+    if len(header) != 3 or header[0] != "dim:" or not all(h.isdigit() for h in header[1:]):
+        raise TrackError(f"{source}:1:1: expected the header 'dim: HEIGHT WIDTH'")
+    height, width = int(header[1]), int(header[2])
+    if height < 1 or width < 1:
+        raise TrackError(f"{source}:1:1: height and width must be positive")
+    rows = [line.rstrip() for line in lines[1:]]
+    while len(rows) > height and not rows[-1]:
+        rows.pop()
+    if len(rows) != height:
+        raise TrackError(f"{source}:{len(lines) + 1}:1: header says {height} rows, file has {len(rows)}")
+    grid = np.empty((height, width), dtype=np.int8)
+    for r, row in enumerate(rows):
+        line_no = r + 2
+        if len(row) != width:
+            raise TrackError(
+                f"{source}:{line_no}:{min(len(row), width) + 1}: row has {len(row)} cells, header says {width}"
+            )
+        for c, char in enumerate(row):
+            if char not in _CELL_CODES:
+                raise TrackError(f"{source}:{line_no}:{c + 1}: unknown cell character {char!r}")
+            grid[r, c] = _CELL_CODES[char]
+    if not (grid == START).any():
+        raise TrackError(f"{source}: no start cell ('s')")
+    if not (grid == GOAL).any():
+        raise TrackError(f"{source}: no goal cell ('g')")
+    return grid
+
+
+def compute_features(grid: np.ndarray) -> np.ndarray:
+    """int32[H, W, 11]: racetrackgym's ``Map.init_distances`` for every cell.
+
+    Wall distance: steps along the direction to the first wall or off-map cell. Goal
+    distance: (dx, dy, |dx| + |dy|) to the Manhattan-nearest goal cell, the first in
+    row-major order on ties. Terminal (goal, wall) cells get zeros.
+    """
+    height, width = grid.shape
+    rows, cols = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
+    features = np.zeros((height, width, N_FEATURES), dtype=np.int32)
+    wall = np.pad(grid == WALL, 1, constant_values=True)  # off-map counts as wall
+    for k, (dr, dc) in enumerate(WALL_DIRECTIONS):
+        features[..., k] = _ray_lengths(wall, int(dr), int(dc))
+    best = np.full((height, width), height + width + 2)
+    for goal_r, goal_c in np.argwhere(grid == GOAL):  # row-major; strict '<' keeps the first
+        dr, dc = goal_r - rows, goal_c - cols
+        manhattan = np.abs(dr) + np.abs(dc)
+        closer = manhattan < best
+        best = np.where(closer, manhattan, best)
+        features[..., 8] = np.where(closer, dr, features[..., 8])
+        features[..., 9] = np.where(closer, dc, features[..., 9])
+    features[..., 10] = best
+    terminal = (grid == GOAL) | (grid == WALL)
+    features[terminal] = 0
+    return features
+
+
+def _ray_lengths(wall: np.ndarray, dr: int, dc: int) -> np.ndarray:
+    """int32[H, W]: steps from each cell along (dr, dc) to the first wall of the padded
+    ``wall`` mask, by the recurrence d(cell) = 1 if wall(next) else 1 + d(next), swept
+    against the direction (one vectorised row or column at a time)."""
+    height, width = wall.shape[0] - 2, wall.shape[1] - 2
+    dist = np.zeros(wall.shape, dtype=np.int32)
+    if dr != 0:
+        cols = slice(1 + dc, width + 1 + dc)
+        for r in range(height, 0, -1) if dr == 1 else range(1, height + 1):
+            dist[r, 1:-1] = np.where(wall[r + dr, cols], 1, 1 + dist[r + dr, cols])
+    else:
+        for c in range(width, 0, -1) if dc == 1 else range(1, width + 1):
+            dist[1:-1, c] = np.where(wall[1:-1, c + dc], 1, 1 + dist[1:-1, c + dc])
+    return dist[1:-1, 1:-1]

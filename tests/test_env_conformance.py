@@ -1,0 +1,138 @@
+"""Differential test against racetrackgym itself, and replays of recorded racetrackgym runs."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from racetrack_jax import EnvParams, Racetrack, load_track, shipped_maps
+
+rtg_env = pytest.importorskip("racetrackgym.environment")
+from racetrackgym.argument_parser import RacetrackParser  # noqa: E402
+
+EPISODES, HORIZON = 24, 40
+
+
+class _LazyDistances:
+    """racetrackgym's ``Map.init_distances`` evaluated per cell on demand.
+
+    The same per-cell code racetrackgym runs eagerly (minutes on its 330 x 300 maps), so
+    the reference features stay racetrackgym's own.
+    """
+
+    def __init__(self, rt_map):
+        self.rt_map = rt_map
+
+    def __getitem__(self, x):
+        rt_map = self.rt_map
+
+        class _Row:
+            def __getitem__(self, y):
+                if rt_map.terminal(x, y):
+                    return np.zeros(11).tolist()
+                return rt_map.calculate_wall_distances(x, y) + rt_map.calculate_goal_distances(x, y)
+
+        return _Row()
+
+
+@pytest.fixture
+def reference(monkeypatch):
+    monkeypatch.setattr(
+        rtg_env.Map, "init_distances", lambda self: setattr(self, "distances", _LazyDistances(self))
+    )
+
+    def make(name):
+        return rtg_env.Environment(RacetrackParser().parse_args([name]))  # noise off by default
+
+    return make
+
+
+def _rollout(env, params, pos, vel, actions):
+    """Our environment over [E, T] actions from [E, 2] states; per-step arrays [T, E, ...]."""
+
+    def one(pos, vel, acts):
+        _, state = env.reset_to(pos, vel)
+
+        def body(state, a):
+            obs, state, reward, done, _ = env.step(jax.random.key(0), state, a, params)
+            return state, (state.pos, state.vel, reward, done, obs)
+
+        return jax.lax.scan(body, state, acts)[1]
+
+    return jax.jit(jax.vmap(one))(jnp.asarray(pos), jnp.asarray(vel), jnp.asarray(actions))
+
+
+@pytest.mark.parametrize("name", sorted(shipped_maps()))
+def test_matches_racetrackgym(name, reference):
+    track = load_track(name)
+    env = Racetrack(track)
+    params = EnvParams(noise_prob=0.0, max_steps=10_000)
+    rng = np.random.default_rng(int(track.digest[:8], 16))
+    pos = track.free_cells[rng.integers(0, len(track.free_cells), EPISODES)]
+    speed = [min(s, 4) for s in track.max_speed]
+    vel = np.stack([rng.integers(-s, s + 1, EPISODES) for s in speed], -1).astype(np.int32)
+    vel[: EPISODES // 3] = 0  # some from rest, as episodes start
+    actions = rng.integers(0, 9, (EPISODES, HORIZON))
+    actions[EPISODES // 2 :] = np.where(
+        rng.random((EPISODES - EPISODES // 2, HORIZON)) < 0.7, 4, actions[EPISODES // 2 :]
+    )
+    ours = [np.asarray(x) for x in _rollout(env, params, pos, vel, actions)]
+    ref = reference(name)
+    mismatches, compared = [], 0
+    for e in range(EPISODES):
+        ref.reset_to_state(pos[e], vel[e])
+        for t in range(HORIZON):
+            reward, state, done = ref.step(int(actions[e, t]))
+            got = (
+                ours[0][e, t].tolist(),
+                ours[1][e, t].tolist(),
+                float(ours[2][e, t]),
+                bool(ours[3][e, t]),
+                ours[4][e, t].tolist(),
+            )
+            want = (
+                list(map(int, state[:2])),
+                list(map(int, state[2:4])),
+                float(reward),
+                bool(done),
+                [float(v) for v in state],
+            )
+            compared += 1
+            if got != want:
+                mismatches.append((e, t, got, want))
+            if done:
+                break
+    assert compared >= EPISODES
+    assert not mismatches, f"{len(mismatches)} mismatches, first: {mismatches[0]}"
+
+
+@pytest.mark.parametrize("map_name", ["maze", "river-deadend"])
+def test_golden_replays(shared_dir, map_name):
+    path = shared_dir / "golden" / f"racetrackgym_{map_name}.jsonl"
+    if not path.exists():
+        pytest.skip(f"{path} is absent")
+    runs = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    env = Racetrack(load_track(map_name))
+    step = jax.jit(lambda s, a, p: env.step(jax.random.key(0), s, a, p))
+    mismatches = 0
+    for run in runs:
+        assert run["noise_probability"] == 0.0
+        params = EnvParams(
+            noise_prob=0.0, max_steps=10_000, **{f"{k}_reward": float(v) for k, v in run["rewards"].items()}
+        )
+        obs, state = env.reset_to(run["start"]["pos"], run["start"]["vel"])
+        mismatches += obs.tolist() != [float(v) for v in run["start_obs"]]
+        for action, want in zip(run["actions"], run["steps"], strict=True):
+            obs, state, reward, done, info = step(state, action, params)
+            got = (state.pos.tolist(), state.vel.tolist(), float(reward), bool(done), obs[4:].tolist())
+            mismatches += got != (
+                want["pos"],
+                want["vel"],
+                float(want["reward"]),
+                want["done"],
+                [float(v) for v in want["features"]],
+            )
+        assert {1: "goal", 2: "crash"}[int(info["outcome"])] == run["outcome"]
+    assert len(runs) > 100 and mismatches == 0
