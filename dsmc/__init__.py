@@ -1,0 +1,34 @@
+"""Deep statistical model checking of Racetrack policies: batched statistical evaluation,
+exact values of the induced Markov chain, and optimal values (thesis sections 4.2-4.3)."""
+
+from dsmc.bounds import hoeffding_half_width, sample_size, wilson_interval
+from dsmc.exact import ExactValues, OptimalValues, StateSpace, exact, optimal, policy_values, state_space
+from dsmc.heatmap import cell_map, save_heatmap
+from dsmc.policies import FunctionPolicy, GreedyPolicy, TablePolicy, greedy_q_policy, ppo_actor_policy
+from dsmc.smc import EvalResult, evaluate, free_states, given_states, rollout_sums, start_states
+
+__all__ = [
+    "EvalResult",
+    "ExactValues",
+    "FunctionPolicy",
+    "GreedyPolicy",
+    "OptimalValues",
+    "StateSpace",
+    "TablePolicy",
+    "evaluate",
+    "exact",
+    "free_states",
+    "given_states",
+    "cell_map",
+    "greedy_q_policy",
+    "save_heatmap",
+    "hoeffding_half_width",
+    "optimal",
+    "policy_values",
+    "ppo_actor_policy",
+    "rollout_sums",
+    "sample_size",
+    "start_states",
+    "state_space",
+    "wilson_interval",
+]

@@ -1,0 +1,288 @@
+"""Exact values of a policy's Markov chain and optimal values of the MDP, by backward
+induction over every state reachable from rest (no statistical error).
+
+The state space is built once per (track, collision rule): every state reachable from any
+free cell at rest under any actions (so it contains every policy's closure), with the
+successor and move outcome of each of the 9 actions. A policy's induced chain takes its
+action with probability 1 - noise_prob and the no-op (action 4) otherwise (section 2.4).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from dsmc.policies import TablePolicy, as_policy
+from dsmc.smc import GAMMA
+from racetrack_jax import ACCELERATIONS, CRASHED, GOAL_REACHED, N_ACTIONS, RUNNING, EnvParams, Racetrack
+
+NOOP = 4
+_UNCOVERED = -2  # a running successor outside the velocity range of the dense index
+
+
+@struct.dataclass
+class StateIndex:
+    """(pos, vel) -> index into a StateSpace's states (-1 where absent), as a pytree."""
+
+    dense: jax.Array  # int32[H * W * side^2]
+    height: int = struct.field(pytree_node=False)
+    width: int = struct.field(pytree_node=False)
+    speed: int = struct.field(pytree_node=False)
+
+    def __call__(self, pos: jax.Array, vel: jax.Array) -> jax.Array:
+        pos, vel = jnp.asarray(pos, jnp.int32), jnp.asarray(vel, jnp.int32)
+        side = 2 * self.speed + 1
+        inside = (
+            (pos[..., 0] >= 0) & (pos[..., 0] < self.height) & (pos[..., 1] >= 0) & (pos[..., 1] < self.width)
+        )
+        inside &= jnp.all(jnp.abs(vel) <= self.speed, axis=-1)
+        cell = jnp.clip(pos[..., 0], 0, self.height - 1) * self.width + jnp.clip(
+            pos[..., 1], 0, self.width - 1
+        )
+        v = jnp.clip(vel + self.speed, 0, side - 1)
+        return jnp.where(inside, self.dense[(cell * side + v[..., 0]) * side + v[..., 1]], -1)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class StateSpace:
+    """The states reachable from rest, with their transitions under each action.
+
+    pos, vel: int32[S, 2]; succ: int32[S, 9] successor state (-1 when the move ends the
+    episode); outcome: int8[S, 9] RUNNING / GOAL_REACHED / CRASHED of each move.
+    """
+
+    env: Racetrack
+    collision: str
+    pos: np.ndarray
+    vel: np.ndarray
+    succ: np.ndarray
+    outcome: np.ndarray
+    index: StateIndex
+
+    @property
+    def size(self) -> int:
+        return self.pos.shape[0]
+
+    def observations(self) -> jax.Array:
+        return self.env.observation(jnp.asarray(self.pos), jnp.asarray(self.vel))
+
+    def action_dict(self, actions) -> dict[tuple[tuple[int, int], tuple[int, int]], int]:
+        """{((row, col), (v_row, v_col)): action} of int[S] ``actions``, to drive a plain
+        Python simulator (racetrackgym) with a table policy."""
+        actions = np.asarray(actions).tolist()
+        pairs = zip(self.pos.tolist(), self.vel.tolist(), actions, strict=True)
+        return {(tuple(p), tuple(v)): a for p, v, a in pairs}
+
+
+_SPACES: dict[tuple[int, str], StateSpace] = {}
+
+
+def state_space(env: Racetrack, collision: str = "first-hit") -> StateSpace:
+    """The reachable state space of ``env`` (cached per environment and collision rule)."""
+    key = (id(env), collision)
+    if key not in _SPACES or _SPACES[key].env is not env:
+        _SPACES[key] = _build_state_space(env, collision)
+    return _SPACES[key]
+
+
+def _build_state_space(env: Racetrack, collision: str) -> StateSpace:
+    height, width = env.track.shape
+    speed = env.max_speed
+    side = 2 * speed + 1
+    cells = env.track.free_cells
+    # dense candidates: every free cell with every velocity in the bound
+    vgrid = np.mgrid[-speed : speed + 1, -speed : speed + 1].reshape(2, -1).T.astype(np.int32)
+    cand_pos = np.repeat(cells, len(vgrid), axis=0)
+    cand_vel = np.tile(vgrid, (len(cells), 1))
+
+    def dense_of(pos, vel):
+        return ((pos[..., 0] * width + pos[..., 1]) * side + vel[..., 0] + speed) * side + vel[..., 1] + speed
+
+    new_vel = cand_vel[:, None, :] + ACCELERATIONS[None]
+    new_pos = cand_pos[:, None, :] + new_vel
+    outcome = np.asarray(_move_outcomes(env, cand_pos, new_vel, EnvParams(collision=collision)))
+    covered = np.all(np.abs(new_vel) <= speed, axis=-1)
+    succ_dense = np.where(
+        outcome == RUNNING,
+        np.where(covered, dense_of(new_pos, np.clip(new_vel, -speed, speed)), _UNCOVERED),
+        -1,
+    )
+    # breadth-first closure from every free cell at rest, on dense indices
+    n_dense = height * width * side * side
+    dense_to_cand = np.full(n_dense, -1, np.int64)
+    dense_to_cand[dense_of(cand_pos, cand_vel)] = np.arange(len(cand_pos))
+    reached = np.zeros(len(cand_pos), bool)
+    frontier = dense_to_cand[dense_of(cells, np.zeros_like(cells))]
+    while frontier.size:
+        reached[frontier] = True
+        nxt = succ_dense[frontier].ravel()
+        if (nxt == _UNCOVERED).any():
+            raise RuntimeError("a reachable move leaves the speed bound: Track.max_speed is wrong")
+        nxt = dense_to_cand[np.unique(nxt[nxt >= 0])]
+        frontier = nxt[~reached[nxt]]
+    states = np.flatnonzero(reached)
+    cand_to_state = np.full(len(cand_pos), -1, np.int32)
+    cand_to_state[states] = np.arange(len(states))
+    succ = np.where(
+        succ_dense[states] >= 0, cand_to_state[dense_to_cand[np.maximum(succ_dense[states], 0)]], -1
+    )
+    dense = np.full(n_dense, -1, np.int32)
+    dense[dense_of(cand_pos[states], cand_vel[states])] = np.arange(len(states))
+    return StateSpace(
+        env=env,
+        collision=collision,
+        pos=cand_pos[states],
+        vel=cand_vel[states],
+        succ=succ.astype(np.int32),
+        outcome=outcome[states].astype(np.int8),
+        index=StateIndex(dense=jnp.asarray(dense), height=height, width=width, speed=speed),
+    )
+
+
+def _move_outcomes(env, pos, vel, params, chunk: int = 1 << 18):
+    """env.move_outcome of pos[i] moving by each vel[i, a], jitted over chunks of states."""
+    fn = jax.jit(lambda p, v: env.move_outcome(p[:, None, :], v, params))
+    out = [
+        fn(jnp.asarray(pos[i : i + chunk]), jnp.asarray(vel[i : i + chunk]))
+        for i in range(0, len(pos), chunk)
+    ]
+    return np.concatenate([np.asarray(o) for o in out])
+
+
+@struct.dataclass
+class ExactValues:
+    """Exact time-bounded values of a fresh episode (max_steps horizon) per state."""
+
+    grp: jax.Array  # float32[S]
+    ret: jax.Array  # expected discounted return
+    var: jax.Array  # return variance
+    index: StateIndex
+
+    def _at(self, values, pos, vel):
+        state = self.index(pos, vel)
+        return jnp.where(state >= 0, values[jnp.maximum(state, 0)], jnp.nan)
+
+    def grp_at(self, pos, vel) -> jax.Array:
+        """GRP at int32[..., 2] states; NaN for states outside the reachable space."""
+        return self._at(self.grp, pos, vel)
+
+    def return_at(self, pos, vel) -> jax.Array:
+        return self._at(self.ret, pos, vel)
+
+    def var_at(self, pos, vel) -> jax.Array:
+        return self._at(self.var, pos, vel)
+
+
+def _move_values(outcome, succ, grp, ret, ret_sq, last, params):
+    """(GRP, E[G], E[G^2]) of the moves given their outcomes and successors' values."""
+    running = outcome == RUNNING
+    nxt = jnp.maximum(succ, 0)
+    step = jnp.where(last, 0.0, params.step_reward)  # the step-cap step earns 0
+    goal, crash = params.goal_reward, params.crash_reward
+    g = jnp.where(running & ~last, grp[nxt], (outcome == GOAL_REACHED).astype(jnp.float32))
+    cont = jnp.where(last, 0.0, 1.0)
+    r_run = step + GAMMA * cont * ret[nxt]
+    r2_run = step**2 + 2 * step * GAMMA * cont * ret[nxt] + GAMMA**2 * cont * ret_sq[nxt]
+    r = jnp.where(
+        running, r_run, jnp.where(outcome == GOAL_REACHED, goal, jnp.where(outcome == CRASHED, crash, 0.0))
+    )
+    r2 = jnp.where(
+        running,
+        r2_run,
+        jnp.where(outcome == GOAL_REACHED, goal**2, jnp.where(outcome == CRASHED, crash**2, 0.0)),
+    )
+    return g, r, r2
+
+
+def policy_values(succ, outcome, actions, params: EnvParams):
+    """Traceable backward induction for the chain of ``actions`` (int32[S]): max_steps
+    steps of gathers. Returns float32[S] GRP, expected return, return variance."""
+    rows = jnp.arange(succ.shape[0])[:, None]
+    moves = jnp.stack([actions, jnp.full_like(actions, NOOP)], -1)  # [S, 2]: chosen, noise
+    out, nxt = outcome[rows, moves], succ[rows, moves]
+    prob = jnp.stack([1.0 - params.noise_prob, params.noise_prob])
+
+    def backward(k, values):
+        # iteration k turns the values with k steps left into those with k + 1 left;
+        # with one step left (k == 0) a move that does not end the episode hits the cap
+        g, r, r2 = _move_values(out, nxt, *values, k == 0, params)
+        return g @ prob, r @ prob, r2 @ prob
+
+    zeros = jnp.zeros(succ.shape[0])
+    grp, ret, ret_sq = jax.lax.fori_loop(0, params.max_steps, backward, (zeros, zeros, zeros))
+    return grp, ret, jnp.maximum(ret_sq - ret**2, 0.0)
+
+
+@jax.jit
+def _exact_jit(succ, outcome, obs, policy, params):
+    return policy_values(succ, outcome, policy(obs), params)
+
+
+def exact(env: Racetrack, params: EnvParams, policy) -> ExactValues:
+    """Exact GRP, expected discounted return and return variance of ``policy`` from every
+    state reachable from rest (a fresh episode of at most max_steps steps from each)."""
+    space = state_space(env, params.collision)
+    grp, ret, var = _exact_jit(
+        jnp.asarray(space.succ), jnp.asarray(space.outcome), space.observations(), as_policy(policy), params
+    )
+    return ExactValues(grp=grp, ret=ret, var=var, index=space.index)
+
+
+@struct.dataclass
+class OptimalValues(ExactValues):
+    """Maximum GRP (``grp``) and, separately, maximum expected return (``ret``) per state;
+    ``var`` is the return variance of ``policy``.
+
+    ``policy`` is greedy in the optimal return (ties broken by GRP): a stationary policy
+    that attains ``ret``. The GRP maximum needs a plan that depends on the time left, so
+    no stationary policy need reach ``grp``; the discounted return rewards fast, safe
+    routes, and this policy comes close (exact GRP from maze's start 0.77 vs 0.80 at
+    noise 0.25). Greedy in the full-horizon GRP instead would be far worse (0.56): with
+    100 steps left, dawdling costs no GRP."""
+
+    policy: TablePolicy = None
+
+
+@jax.jit
+def _optimal_jit(succ, outcome, params):
+    n_states = succ.shape[0]
+    noop = jnp.full((n_states, N_ACTIONS), NOOP)
+    acts = jnp.broadcast_to(jnp.arange(N_ACTIONS), (n_states, N_ACTIONS))
+    rows = jnp.arange(n_states)[:, None]
+
+    def q_values(values, k):  # k as in policy_values
+        g, r, r2 = _move_values(outcome[rows, acts], succ[rows, acts], *values, k == 0, params)
+        g0, r0, r20 = _move_values(outcome[rows, noop], succ[rows, noop], *values, k == 0, params)
+        p = params.noise_prob
+        return (1 - p) * g + p * g0, (1 - p) * r + p * r0, (1 - p) * r2 + p * r20
+
+    def backward(k, carry):
+        best_grp, best_ret = carry
+        zeros = jnp.zeros(n_states)
+        q_grp = q_values((best_grp, zeros, zeros), k)[0]
+        q_ret = q_values((zeros, best_ret, zeros), k)[1]
+        return q_grp.max(-1), q_ret.max(-1)
+
+    zeros = jnp.zeros(n_states)
+    best_grp, best_ret = jax.lax.fori_loop(0, params.max_steps - 1, backward, (zeros, zeros))
+    zeros = jnp.zeros(n_states)
+    q_grp = q_values((best_grp, zeros, zeros), params.max_steps - 1)[0]
+    q_ret = q_values((zeros, best_ret, zeros), params.max_steps - 1)[1]
+    top = q_ret >= q_ret.max(-1, keepdims=True) - 1e-4
+    actions = jnp.argmax(jnp.where(top, q_grp, -jnp.inf), -1).astype(jnp.int32)
+    return q_grp.max(-1), q_ret.max(-1), actions
+
+
+def optimal(env: Racetrack, params: EnvParams) -> OptimalValues:
+    """Value iteration over the MDP (all 9 actions): the maximum GRP within max_steps and
+    the maximum expected discounted return from every reachable state, with a policy."""
+    space = state_space(env, params.collision)
+    succ, outcome = jnp.asarray(space.succ), jnp.asarray(space.outcome)
+    grp, ret, actions = _optimal_jit(succ, outcome, params)
+    policy = TablePolicy(index=space.index, actions=actions)
+    _, _, var = jax.jit(policy_values)(succ, outcome, actions, params)
+    return OptimalValues(grp=grp, ret=ret, var=var, index=space.index, policy=policy)

@@ -1,0 +1,66 @@
+"""Deterministic policies as pytrees: ``policy(obs float32[..., 15]) -> int32[...]`` actions.
+
+Parameters are pytree leaves, so a jitted evaluation takes a new network's parameters
+without recompiling, and the same objects run inside the training loop's jit.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+
+@struct.dataclass
+class GreedyPolicy:
+    """argmax over ``apply_fn(params, obs)``: Q-values (DQN) or actor logits (PPO)."""
+
+    apply_fn: Callable = struct.field(pytree_node=False)
+    params: Any
+
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        return jnp.argmax(self.apply_fn(self.params, obs), axis=-1).astype(jnp.int32)
+
+
+@struct.dataclass
+class TablePolicy:
+    """An action per state of a ``StateSpace`` (see ``dsmc.exact``); no-op elsewhere."""
+
+    index: Any  # the space's dense (pos, vel) -> state index lookup
+    actions: jax.Array  # int32[S]
+
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        state = self.index(obs[..., :2].astype(jnp.int32), obs[..., 2:4].astype(jnp.int32))
+        return jnp.where(state >= 0, self.actions[jnp.maximum(state, 0)], 4).astype(jnp.int32)
+
+
+@struct.dataclass
+class FunctionPolicy:
+    """A plain function of observations, held static (it compiles once per function object)."""
+
+    fn: Callable = struct.field(pytree_node=False)
+
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        return jnp.asarray(self.fn(obs), jnp.int32)
+
+
+def greedy_q_policy(apply_fn: Callable, params: Any) -> GreedyPolicy:
+    """Greedy policy of a Q-network: ``apply_fn(params, obs) -> float[..., 9]``."""
+    return GreedyPolicy(apply_fn=apply_fn, params=params)
+
+
+def ppo_actor_policy(apply_fn: Callable, params: Any) -> GreedyPolicy:
+    """Deterministic (argmax) policy of a PPO actor: ``apply_fn(params, obs) -> logits[..., 9]``."""
+    return GreedyPolicy(apply_fn=apply_fn, params=params)
+
+
+def as_policy(policy) -> Any:
+    """Policies from this module pass through; a bare function becomes a FunctionPolicy."""
+    if isinstance(policy, GreedyPolicy | TablePolicy | FunctionPolicy):
+        return policy
+    if callable(policy):
+        return FunctionPolicy(fn=policy)
+    raise TypeError(f"a policy must be callable on observations, got {type(policy).__name__}")

@@ -1,0 +1,195 @@
+"""Batched deep statistical model checking (thesis section 4.2): the greedy policy's
+Markov chain is sampled ``runs`` times from each of N start states in one jitted call."""
+
+from __future__ import annotations
+
+from functools import partial
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from dsmc.bounds import hoeffding_half_width, sample_size
+from dsmc.policies import as_policy
+from racetrack_jax import CRASHED, GOAL_REACHED, STEP_CAP, EnvParams, Racetrack
+
+GAMMA = 0.99
+METRICS = ("grp", "return")
+DEFAULT_CHUNK = 1 << 13
+SUMS = ("goal", "crash", "cap", "ret", "ret_sq", "length")
+
+
+@struct.dataclass
+class EvalResult:
+    """Per start state (arrays of shape [N]); ``half_width``: the Hoeffding eps the runs
+    guarantee at confidence 1 - kappa for the chosen metric."""
+
+    grp: jax.Array
+    mean_return: jax.Array
+    return_var: jax.Array
+    crash_prob: jax.Array
+    cap_prob: jax.Array
+    mean_length: jax.Array
+    runs: int = struct.field(pytree_node=False)
+    half_width: float = struct.field(pytree_node=False)
+
+
+def metric_range(metric: str, params: EnvParams) -> float:
+    """Width of the values the metric averages: 1 for GRP, goal - crash reward for returns."""
+    if metric not in METRICS:
+        raise ValueError(f"metric must be one of {METRICS}, got {metric!r}")
+    return 1.0 if metric == "grp" else float(params.goal_reward - params.crash_reward)
+
+
+def start_states(env: Racetrack) -> tuple[np.ndarray, np.ndarray]:
+    """The track's start cells at rest: (pos, vel) int32[N, 2]."""
+    pos = env.track.start_cells
+    return pos, np.zeros_like(pos)
+
+
+def free_states(env: Racetrack) -> tuple[np.ndarray, np.ndarray]:
+    """Every free (non-terminal) cell at rest, for global heatmaps: (pos, vel) int32[N, 2]."""
+    pos = env.track.free_cells
+    return pos, np.zeros_like(pos)
+
+
+def given_states(env: Racetrack, pos, vel) -> tuple[np.ndarray, np.ndarray]:
+    """Arbitrary states (pseudo initial states carry velocities), checked against the env."""
+    pos, vel = np.asarray(pos, np.int32).reshape(-1, 2), np.asarray(vel, np.int32).reshape(-1, 2)
+    if pos.shape != vel.shape:
+        raise ValueError(f"pos and vel disagree in shape: {pos.shape} vs {vel.shape}")
+    env.check_states(pos, vel)
+    return pos, vel
+
+
+def rollout_sums(env, params, policy, pos, vel, key, runs: int, chunk: int = DEFAULT_CHUNK):
+    """Traceable core of ``evaluate``: per-state sums over ``runs`` episodes each.
+
+    A pool of ``chunk`` slots steps episodes together; a slot whose episode ends adds its
+    results to its start state's sums and takes the next episode (episode e starts in
+    state e // runs), so finished episodes cost nothing and the loop ends when the last
+    episode does. Memory is the pool, about ``chunk`` x (120 bytes + the policy's
+    activations) (1 MiB + activations at the default 2^13), plus 24 bytes per state.
+    Returns dict of float32[N]: goal, crash, cap, ret, ret_sq, length.
+    """
+    n_states = pos.shape[0]
+    total = n_states * runs
+    slots = min(chunk, total)
+    chex.assert_shape([pos, vel], (n_states, 2))
+
+    def fresh(episode):
+        """State, return and discount of the episodes ``episode`` (-1: an idle slot)."""
+        start = jnp.clip(episode // runs, 0, n_states - 1)
+        _, state = env.reset_to(pos[start], vel[start])
+        return state.replace(done=episode < 0), jnp.zeros(slots), jnp.ones(slots)
+
+    def cond(carry):
+        return jnp.any(carry["episode"] >= 0)
+
+    def body(carry):
+        state, episode = carry["state"], carry["episode"]
+        action = policy(env.get_obs(state))
+        noisy = env.sample_noise(jax.random.fold_in(key, carry["t"]), params, (slots,))
+        _, state, reward, done, _ = env.step_with_noise(state, action, noisy, params)
+        ret = carry["ret"] + carry["discount"] * reward
+        finished = (episode >= 0) & done
+        results = (
+            jnp.stack(
+                [
+                    state.outcome == GOAL_REACHED,
+                    state.outcome == CRASHED,
+                    state.outcome == STEP_CAP,
+                    ret,
+                    ret * ret,
+                    state.t,
+                ],
+                -1,
+            )
+            * finished[:, None]
+        )
+        owner = jnp.clip(episode // runs, 0, n_states - 1)
+        sums = carry["sums"] + jax.ops.segment_sum(results, owner, n_states)
+        # refill finished slots with the next episodes, in slot order
+        rank = jnp.cumsum(finished) - 1
+        refill = carry["next"] + rank
+        refill = jnp.where(refill < total, refill, -1)
+        episode = jnp.where(finished, refill, episode)
+        new_state, new_ret, new_discount = fresh(episode)
+        pick = lambda new, old: jnp.where(finished.reshape((-1,) + (1,) * (old.ndim - 1)), new, old)
+        return {
+            "state": jax.tree.map(pick, new_state, state),
+            "ret": pick(new_ret, ret),
+            "discount": pick(new_discount, carry["discount"] * GAMMA),
+            "episode": episode,
+            "next": carry["next"] + finished.sum(),
+            "t": carry["t"] + 1,
+            "sums": sums,
+        }
+
+    episode = jnp.arange(slots)
+    state, ret, discount = fresh(episode)
+    carry = {
+        "state": state,
+        "ret": ret,
+        "discount": discount,
+        "episode": episode,
+        "next": jnp.int32(slots),
+        "t": jnp.int32(0),
+        "sums": jnp.zeros((n_states, len(SUMS))),
+    }
+    sums = jax.lax.while_loop(cond, body, carry)["sums"]
+    return {name: sums[:, k] for k, name in enumerate(SUMS)}
+
+
+def summarize(sums, runs: int, half_width: float) -> EvalResult:
+    mean = {k: v / runs for k, v in sums.items()}
+    return EvalResult(
+        grp=mean["goal"],
+        mean_return=mean["ret"],
+        return_var=jnp.maximum(mean["ret_sq"] - mean["ret"] ** 2, 0.0) * runs / max(runs - 1, 1),
+        crash_prob=mean["crash"],
+        cap_prob=mean["cap"],
+        mean_length=mean["length"],
+        runs=runs,
+        half_width=half_width,
+    )
+
+
+@partial(jax.jit, static_argnames=("env", "runs", "chunk"))
+def _evaluate_sums(env, params, policy, pos, vel, key, runs, chunk):
+    return rollout_sums(env, params, policy, pos, vel, key, runs, chunk)
+
+
+def evaluate(
+    env: Racetrack,
+    params: EnvParams,
+    policy,
+    pos,
+    vel,
+    key: jax.Array,
+    eps: float = 0.05,
+    kappa: float = 0.05,
+    runs: int | None = None,
+    metric: str = "grp",
+    chunk: int = DEFAULT_CHUNK,
+) -> EvalResult:
+    """Statistical evaluation of a deterministic ``policy`` from each (pos[i], vel[i]).
+
+    ``runs`` defaults to ``sample_size(eps, kappa)`` for the metric (GRP: range 1;
+    return: range goal - crash reward). Discounted return uses gamma = 0.99, the reward
+    of step t weighted by gamma^t, as racetrackgym's evaluator does. The same key gives
+    the same result; different keys give independent runs.
+    """
+    value_range = metric_range(metric, params)
+    runs = sample_size(eps, kappa, value_range) if runs is None else int(runs)
+    if runs < 1:
+        raise ValueError(f"runs must be at least 1, got {runs}")
+    if chunk < 1:
+        raise ValueError(f"chunk must be at least 1, got {chunk}")
+    pos, vel = given_states(env, pos, vel)
+    sums = _evaluate_sums(
+        env, params, as_policy(policy), jnp.asarray(pos), jnp.asarray(vel), key, runs, chunk
+    )
+    return summarize(sums, runs, float(hoeffding_half_width(runs, kappa, value_range)))

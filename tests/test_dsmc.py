@@ -1,0 +1,207 @@
+import itertools
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import dsmc
+from dsmc.exact import state_space
+from racetrack_jax import GOAL_REACHED, EnvParams, Racetrack, load_track
+from racetrack_jax.track import Track, compute_features, parse_track_text
+
+GAMMA = 0.99
+
+
+def _hand_track():
+    grid = parse_track_text("dim: 4 5\nxx.gg\ns...x\ns.x..\n....x\n")
+    return Track(name="hand", grid=grid, features=compute_features(grid))
+
+
+def _fixed_policy(obs):
+    """A deterministic, state-dependent policy: reaches the goal from some cells, not others."""
+    p = obs[..., :4].astype(jnp.int32)
+    return (p[..., 0] * 3 + p[..., 1] * 2 + p[..., 2] + 5 * p[..., 3]) % 9
+
+
+def test_sample_size_and_bad_arguments():
+    assert dsmc.sample_size(0.05, 0.05) == 738
+    assert dsmc.sample_size(4, 0.05, value_range=120) == 1660
+    assert abs(dsmc.hoeffding_half_width(738, 0.05) - 0.05) < 1e-4
+    for eps, kappa in [(0, 0.05), (-1, 0.05), (0.05, 0), (0.05, 1), (0.05, 1.5)]:
+        with pytest.raises(ValueError, match="eps must be positive|kappa must lie in"):
+            dsmc.sample_size(eps, kappa)
+
+
+def test_wilson_interval():
+    lo, hi = dsmc.wilson_interval(np.array([0, 50, 100]), np.array([100, 100, 100]), 0.05)
+    assert lo[0] == 0 and 0.0 < hi[0] < 0.05
+    assert lo[1] < 0.5 < hi[1] and abs((hi[1] - lo[1]) / 2 - 0.096) < 0.005
+    assert hi[2] == 1 and lo[2] > 0.95
+    with pytest.raises(ValueError):
+        dsmc.wilson_interval(5, 3)
+
+
+def _brute_force(env, params, policy, pos, vel, horizon):
+    """(GRP, E[G], Var[G]) of a fresh episode by enumerating every noise sequence."""
+    step = jax.jit(env.step_with_noise)
+    results = []  # (probability, goal, return)
+    for noise in itertools.product([False, True], repeat=horizon):
+        prob, ret = 1.0, 0.0
+        _, state = env.reset_to(pos, vel)
+        for t, noisy in enumerate(noise):
+            if bool(state.done):
+                # the remaining noise events do not matter: count this path once
+                if any(noise[t:]):
+                    prob = 0.0
+                break
+            action = policy(env.get_obs(state))
+            prob *= params.noise_prob if noisy else 1 - params.noise_prob
+            _, state, reward, _, _ = step(state, action, jnp.bool_(noisy), params)
+            ret += GAMMA**t * float(reward)
+        if prob > 0:
+            results.append((prob, int(state.outcome) == GOAL_REACHED, ret))
+    p = np.array([r[0] for r in results])
+    goal = np.array([r[1] for r in results], float)
+    ret = np.array([r[2] for r in results])
+    assert abs(p.sum() - 1) < 1e-9
+    mean = (p * ret).sum()
+    return (p * goal).sum(), mean, (p * (ret - mean) ** 2).sum()
+
+
+def test_exact_equals_brute_force_on_a_tiny_track():
+    env = Racetrack(_hand_track())
+    params = EnvParams(noise_prob=0.3, max_steps=4, step_reward=-1.0)
+    values = dsmc.exact(env, params, _fixed_policy)
+    space = state_space(env)
+    assert space.size > 20
+    rng = np.random.default_rng(0)
+    for s in rng.choice(space.size, 12, replace=False):
+        pos, vel = space.pos[s], space.vel[s]
+        want = _brute_force(env, params, _fixed_policy, pos, vel, params.max_steps)
+        got = (values.grp_at(pos, vel), values.return_at(pos, vel), values.var_at(pos, vel))
+        np.testing.assert_allclose(np.array(got, float), want, rtol=1e-4, atol=1e-4)
+    assert np.isnan(float(values.grp_at(np.array([0, 0]), np.array([0, 0]))))  # a wall cell
+
+
+def test_optimal_dominates_and_its_policy_attains_the_optimal_return():
+    env = Racetrack(load_track("barto-small"))
+    params = EnvParams(noise_prob=0.1)
+    best = dsmc.optimal(env, params)
+    fixed = dsmc.exact(env, params, _fixed_policy)
+    own = dsmc.exact(env, params, best.policy)
+    assert (np.asarray(best.grp) >= np.asarray(fixed.grp) - 1e-5).all()
+    assert (np.asarray(best.grp) >= np.asarray(own.grp) - 1e-5).all()
+    np.testing.assert_allclose(own.ret, best.ret, atol=1e-3)
+    pos, vel = dsmc.start_states(env)
+    assert float(own.grp_at(pos, vel).min()) > 0.95
+
+
+def test_evaluate_agrees_with_exact_within_eps():
+    env = Racetrack(load_track("maze"))
+    params = EnvParams(noise_prob=0.25)
+    policy = dsmc.optimal(env, params).policy
+    pos, vel = dsmc.free_states(env)
+    eps, kappa = 0.1, 0.05
+    result = dsmc.evaluate(env, params, policy, pos, vel, jax.random.key(0), eps=eps, kappa=kappa)
+    assert result.runs == dsmc.sample_size(eps, kappa) and result.grp.shape == (len(pos),)
+    truth = dsmc.exact(env, params, policy)
+    error = np.abs(np.asarray(result.grp) - np.asarray(truth.grp_at(pos, vel)))
+    assert (error <= eps).mean() >= 1 - kappa - 0.01
+    grp = np.asarray(truth.grp_at(pos, vel))
+    assert grp.max() - grp.min() > 0.3  # far from a constant: safe from some cells, not others
+    np.testing.assert_allclose(result.grp + result.crash_prob + result.cap_prob, 1.0, atol=1e-5)
+    ret_err = np.abs(np.asarray(result.mean_return) - np.asarray(truth.return_at(pos, vel)))
+    assert (ret_err <= dsmc.hoeffding_half_width(result.runs, kappa, 120.0)).mean() >= 1 - kappa - 0.01
+
+
+def test_evaluate_is_deterministic_and_keys_are_independent():
+    env = Racetrack(load_track("barto-small"))
+    params = EnvParams(noise_prob=0.5)
+    pos, vel = dsmc.free_states(env)
+    run = lambda key: dsmc.evaluate(env, params, _fixed_policy, pos, vel, key, runs=50, chunk=1000)
+    a, b, c = run(jax.random.key(1)), run(jax.random.key(1)), run(jax.random.key(2))
+    np.testing.assert_array_equal(a.grp, b.grp)
+    np.testing.assert_array_equal(a.mean_return, b.mean_return)
+    assert not np.array_equal(a.mean_return, c.mean_return)
+    assert a.runs == 50 and float(a.mean_length.max()) <= params.max_steps
+
+
+def test_return_metric_sample_size_and_given_states():
+    env = Racetrack(load_track("barto-small"))
+    params = EnvParams(noise_prob=0.1)
+    pos, vel = dsmc.given_states(env, [[11, 5], [8, 10]], [[0, 0], [-1, 1]])
+    result = dsmc.evaluate(env, params, _fixed_policy, pos, vel, jax.random.key(0), eps=4, metric="return")
+    assert result.runs == 1660 and abs(result.half_width - 4) < 0.01
+    with pytest.raises(ValueError, match="metric must be one of"):
+        dsmc.evaluate(env, params, _fixed_policy, pos, vel, jax.random.key(0), metric="grd")
+    with pytest.raises(ValueError, match="exceeds the speed bound"):
+        dsmc.given_states(env, [[11, 5]], [[0, 30]])
+
+
+class _MLP(nn.Module):
+    @nn.compact
+    def __call__(self, x):
+        return nn.Dense(9)(nn.relu(nn.Dense(16)(x)))
+
+
+def test_network_policy_adapters_take_new_parameters_without_recompiling():
+    env = Racetrack(load_track("barto-small"))
+    net = _MLP()
+    obs = jnp.zeros((3, 15))
+    params_a = net.init(jax.random.key(0), obs)
+    params_b = net.init(jax.random.key(1), obs)
+    policy_a = dsmc.greedy_q_policy(net.apply, params_a)
+    policy_b = dsmc.ppo_actor_policy(net.apply, params_b)
+    observed = env.observation(
+        jnp.asarray(env.track.free_cells), jnp.zeros_like(jnp.asarray(env.track.free_cells))
+    )
+    np.testing.assert_array_equal(policy_a(observed), jnp.argmax(net.apply(params_a, observed), -1))
+    p, v = dsmc.start_states(env)
+    dsmc.evaluate(env, EnvParams(), policy_a, p, v, jax.random.key(0), runs=4)
+    cache = dsmc.smc._evaluate_sums._cache_size()
+    dsmc.evaluate(env, EnvParams(), policy_b, p, v, jax.random.key(0), runs=4)
+    assert dsmc.smc._evaluate_sums._cache_size() == cache
+
+
+def test_racetrackgym_agrees_with_exact():
+    rtg_env = pytest.importorskip("racetrackgym.environment")
+    from racetrackgym.argument_parser import RacetrackParser
+
+    env = Racetrack(load_track("barto-small"))
+    params = EnvParams(noise_prob=0.3)
+    policy = dsmc.optimal(env, params).policy
+    truth = dsmc.exact(env, params, policy)
+    space = state_space(env)
+    lookup = space.action_dict(policy.actions)
+    ref = rtg_env.Environment(RacetrackParser().parse_args(["barto-small", "-n", "-np", "0.3", "-s", "7"]))
+    episodes = 300
+    tolerance = float(dsmc.hoeffding_half_width(episodes, 0.01))
+    grp = np.asarray(truth.grp)
+    picked = [int(np.argmin(np.abs(grp - target))) for target in (0.3, 0.5, 0.7, 0.9)]
+    starts = [(tuple(space.pos[s]), tuple(space.vel[s])) for s in picked]
+    assert np.ptp(grp[picked]) > 0.4
+    for pos, vel in starts:
+        goals = 0
+        for _ in range(episodes):
+            ref.reset_to_state(np.array(pos), np.array(vel))
+            for _ in range(params.max_steps):
+                state = (tuple(int(x) for x in ref.position), tuple(int(x) for x in ref.velocity))
+                _, _, done = ref.step(lookup[state])
+                if done:
+                    goals += ref.reached_goal
+                    break
+        assert abs(goals / episodes - float(truth.grp_at(np.array(pos), np.array(vel)))) < tolerance, pos
+
+
+def test_cell_map_and_heatmap(tmp_path):
+    track = load_track("barto-small")
+    pos = np.array([[11, 5], [11, 5], [8, 10]])
+    values = np.array([1.0, 0.0, 0.5])
+    mean = dsmc.cell_map(track, pos, values)
+    assert mean[11, 5] == 0.5 and mean[8, 10] == 0.5 and np.isnan(mean[0, 0])
+    assert dsmc.cell_map(track, pos, values, reduce="sum")[11, 5] == 1.0
+    assert dsmc.cell_map(track, pos, values, reduce="max")[11, 5] == 1.0
+    out = dsmc.save_heatmap(track, mean, tmp_path / "grp.png", title="global GRP", label="GRP")
+    assert out.stat().st_size > 1000
