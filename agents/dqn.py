@@ -1,0 +1,211 @@
+"""DQN (thesis Algorithm 2) and DQN with proportional prioritized replay (Algorithm 3), as
+pure functions of an explicit per-seed state; ``dsmc.training`` drives them in blocks."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from agents import replay as rb
+from agents.networks import MLP, input_scale
+from dsmc.policies import GreedyPolicy
+from racetrack_jax import CRASHED, GOAL_REACHED, N_ACTIONS, RUNNING, STEP_CAP, EnvParams, Racetrack
+
+REPLAY_MODES = ("uniform", "td", "region")
+
+
+@dataclasses.dataclass(frozen=True)
+class DQNConfig:
+    """Appendix A.1 defaults. ``replay``: ``uniform`` (DQN), ``td`` (DQNPR: TD-error
+    priorities with importance weights) or ``region`` (EPR: caller-set priorities, no
+    importance weights). ``capacity``: transitions kept per seed (the thesis's buffer never
+    fills; size it episodes x max_steps or less)."""
+
+    lr: float = 8e-4
+    batch_size: int = 512
+    update_every: int = 4
+    tau: float = 1e-3
+    gamma: float = 0.99
+    eps_start: float = 1.0
+    eps_decay: float = 0.999
+    eps_end: float = 0.05
+    hidden: tuple[int, ...] = (64, 64)
+    replay: str = "uniform"
+    capacity: int = 1_000_000
+    per_alpha: float = 1.0
+    per_eps: float = 1e-6
+    beta_start: float = 0.4
+    scale_inputs: bool = True
+
+    def __post_init__(self):
+        if self.replay not in REPLAY_MODES:
+            raise ValueError(f"replay must be one of {REPLAY_MODES}, got {self.replay!r}")
+        for name in ("lr", "batch_size", "update_every", "capacity"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if not 0 < self.tau <= 1 or not 0 < self.gamma <= 1:
+            raise ValueError("tau and gamma must lie in (0, 1]")
+        if not 0 <= self.eps_end <= self.eps_start <= 1:
+            raise ValueError("need 0 <= eps_end <= eps_start <= 1")
+
+
+@struct.dataclass
+class DQNState:
+    params: dict
+    target_params: dict
+    opt_state: optax.OptState
+    replay: rb.Replay
+    epsilon: jax.Array
+    episodes: jax.Array  # episodes finished (beta annealing)
+    considered: jax.Array  # int32[H * W]: minibatch states per map cell
+    loss_sum: jax.Array
+    updates: jax.Array
+
+
+def outcome_reward(outcome: jax.Array, params: EnvParams) -> jax.Array:
+    """The reward of a stored transition, from its outcome (the env's reward function)."""
+    return jnp.select(
+        [outcome == GOAL_REACHED, outcome == CRASHED, outcome == STEP_CAP],
+        [params.goal_reward, params.crash_reward, 0.0],
+        params.step_reward,
+    ).astype(jnp.float32)
+
+
+def is_terminal(outcome: jax.Array) -> jax.Array:
+    """Goal and crash end the MDP; a step-cap end is no terminal state for the target."""
+    return (outcome != RUNNING) & (outcome != STEP_CAP)
+
+
+class DQN:
+    """``learner = DQN(env, env_params, config, total_episodes)``; methods are pure."""
+
+    def __init__(self, env: Racetrack, env_params: EnvParams, config: DQNConfig, total_episodes: int):
+        self.env, self.env_params, self.config = env, env_params, config
+        self.total_episodes = total_episodes
+        self.update_every = config.update_every
+        self.network = MLP(
+            out=N_ACTIONS, hidden=config.hidden, scale=input_scale(env) if config.scale_inputs else None
+        )
+        self.optimizer = optax.adam(config.lr)
+        height, width = env.track.shape
+        self.state_dtype = jnp.int8 if max(height, width) + env.max_speed + 2 < 127 else jnp.int16
+
+    def init(self, key: jax.Array) -> DQNState:
+        params = self.network.init(key, jnp.zeros((1, 15)))
+        cfg = self.config
+        return DQNState(
+            params=params,
+            target_params=params,
+            opt_state=self.optimizer.init(params),
+            replay=rb.replay_init(cfg.capacity, self.state_dtype, prioritized=cfg.replay != "uniform"),
+            epsilon=jnp.float32(cfg.eps_start),
+            episodes=jnp.int32(0),
+            considered=jnp.zeros(self.env.track.grid.size, jnp.int32),
+            loss_sum=jnp.float32(0),
+            updates=jnp.int32(0),
+        )
+
+    def q_values(self, params, obs):
+        return self.network.apply(params, obs)
+
+    def value(self, state: DQNState, obs: jax.Array) -> jax.Array:
+        """V(s) = max_a Q(s, a) (the value strategy's state value)."""
+        return self.q_values(state.params, obs).max(-1)
+
+    def policy(self, state: DQNState) -> GreedyPolicy:
+        return GreedyPolicy(apply_fn=self.network.apply, params=state.params)
+
+    def act(self, state: DQNState, obs: jax.Array, key: jax.Array) -> tuple[jax.Array, dict]:
+        """Epsilon-greedy action for one observation, and {"value": V(s)}."""
+        q = self.q_values(state.params, obs)
+        explore_key, action_key = jax.random.split(key)
+        random_action = jax.random.randint(action_key, (), 0, N_ACTIONS)
+        explore = jax.random.uniform(explore_key) < state.epsilon
+        return jnp.where(explore, random_action, jnp.argmax(q)).astype(jnp.int32), {"value": q.max()}
+
+    def _targets(self, bootstrap_params, item: rb.Transition):
+        """Observations of s, and r + gamma max_a' Q(s', a') under ``bootstrap_params``
+        (no bootstrap at goal or crash)."""
+        obs = self.env.observation(item.pos.astype(jnp.int32), item.vel.astype(jnp.int32))
+        next_obs = self.env.observation(item.next_pos.astype(jnp.int32), item.next_vel.astype(jnp.int32))
+        reward = outcome_reward(item.outcome, self.env_params)
+        bootstrap = self.q_values(bootstrap_params, next_obs).max(-1)
+        target = reward + self.config.gamma * jnp.where(is_terminal(item.outcome), 0.0, bootstrap)
+        return obs, target
+
+    def new_priority(self, state: DQNState, item: rb.Transition, region_priority: jax.Array) -> jax.Array:
+        """Priority of a new transition: region_priority (EPR, set by the caller), or the
+        thesis's TD-based delta = (|Q_target(s, a) - (r + gamma max_a' Q(s', a'))| + eps_p)^alpha
+        (DQNPR, Algorithm 3 line 7), or 1 (uniform)."""
+        cfg = self.config
+        if cfg.replay == "region":
+            return region_priority
+        if cfg.replay == "uniform":
+            return jnp.float32(1.0)
+        obs, target = self._targets(state.params, item)
+        q_sa = self.q_values(state.target_params, obs)[item.action]
+        return (jnp.abs(q_sa - target) + cfg.per_eps) ** cfg.per_alpha
+
+    def store(self, state: DQNState, item: rb.Transition, info, region_priority, slot, active) -> DQNState:
+        """Append the transition (``info`` and ``slot`` are for on-policy learners)."""
+        priority = self.new_priority(state, item, region_priority)
+        return state.replace(replay=rb.replay_add(state.replay, item, priority, active))
+
+    def update(self, state: DQNState, key: jax.Array, active: jax.Array) -> DQNState:
+        """One gradient step on a minibatch (Algorithm 2 lines 9-12, Algorithm 3 lines
+        10-14) and the soft target update; no change unless active and the buffer holds a
+        batch."""
+        cfg = self.config
+        replay = state.replay
+        if cfg.replay == "uniform":
+            index, weight = rb.sample_uniform(replay, key, cfg.batch_size), jnp.ones(cfg.batch_size)
+        else:
+            index, prob = rb.sample_proportional(replay, key, cfg.batch_size)
+            if cfg.replay == "td":
+                beta = cfg.beta_start + (1 - cfg.beta_start) * jnp.minimum(
+                    state.episodes / self.total_episodes, 1.0
+                )
+                weight = (replay.size * jnp.maximum(prob, 1e-30)) ** -beta
+                weight = weight / weight.max()
+            else:  # EPR: no importance sampling weights (thesis section 4.3.2)
+                weight = jnp.ones(cfg.batch_size)
+        item = rb.gather(replay, index)
+        obs, target = self._targets(state.target_params, item)
+        action = item.action.astype(jnp.int32)
+
+        def loss_fn(params):
+            q_sa = jnp.take_along_axis(self.q_values(params, obs), action[:, None], -1)[:, 0]
+            td = target - q_sa
+            return jnp.mean(weight * td**2), td
+
+        (loss, td), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+        updates, opt_state = self.optimizer.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        target_params = optax.incremental_update(params, state.target_params, cfg.tau)
+        if cfg.replay == "td":
+            replay = rb.set_priorities(replay, index, (jnp.abs(td) + cfg.per_eps) ** cfg.per_alpha)
+        width = self.env.track.shape[1]
+        cells = item.pos[:, 0].astype(jnp.int32) * width + item.pos[:, 1].astype(jnp.int32)
+        new = state.replace(
+            params=params,
+            target_params=target_params,
+            opt_state=opt_state,
+            replay=replay,
+            considered=state.considered.at[cells].add(1),
+            loss_sum=state.loss_sum + loss,
+            updates=state.updates + 1,
+        )
+        ready = active & (replay.size >= cfg.batch_size)
+        return jax.tree.map(lambda a, b: jnp.where(ready, a, b), new, state)
+
+    def end_episode(self, state: DQNState, finished: jax.Array) -> DQNState:
+        """Epsilon decays once per finished episode (x eps_decay, down to eps_end)."""
+        cfg = self.config
+        decayed = jnp.maximum(state.epsilon * cfg.eps_decay, cfg.eps_end)
+        return state.replace(
+            epsilon=jnp.where(finished, decayed, state.epsilon), episodes=state.episodes + finished
+        )

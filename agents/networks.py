@@ -1,0 +1,46 @@
+"""The thesis's networks (Appendix A.1): 15 inputs, two hidden ReLU layers of 64, then the
+head (9 Q-values, 9 actor logits, 1 critic value), with a fixed per-track input scaling."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import flax.linen as nn
+import jax.numpy as jnp
+import numpy as np
+
+from racetrack_jax import Racetrack
+
+
+class MLP(nn.Module):
+    """``x * scale`` through Dense-ReLU layers of ``hidden`` widths and a linear head."""
+
+    out: int
+    hidden: Sequence[int] = (64, 64)
+    scale: tuple[float, ...] | None = None
+
+    @nn.compact
+    def __call__(self, x):
+        if self.scale is not None:
+            x = x * jnp.asarray(self.scale, jnp.float32)
+        for width in self.hidden:
+            x = nn.relu(nn.Dense(width)(x))
+        return nn.Dense(self.out)(x)
+
+
+def input_scale(env: Racetrack) -> tuple[float, ...]:
+    """Fixed observation scaling for a track: positions and goal offsets by the map's size,
+    velocities by the speed bound, wall distances by the longest side, so that every
+    input lies in [-1, 1]. Raw inputs reach 60+ on the thesis maps, which slows Adam's
+    early progress; the scale is a constant, so the learned policy is the same function
+    of the unscaled state."""
+    height, width = env.track.shape
+    side, speed = float(max(height, width)), float(env.max_speed + 1)
+    return tuple(
+        float(v)
+        for v in np.array(
+            [1 / height, 1 / width, 1 / speed, 1 / speed]
+            + [1 / side] * 8
+            + [1 / height, 1 / width, 1 / (height + width)]
+        )
+    )

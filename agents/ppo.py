@@ -1,0 +1,195 @@
+"""PPO, single environment (thesis Algorithm 4): every K steps, M epochs of clipped
+policy-gradient and critic steps on those K transitions, with GAE advantages; separate
+actor and critic networks and optimizers. Driven by ``dsmc.training`` like DQN."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from agents.dqn import is_terminal, outcome_reward
+from agents.networks import MLP, input_scale
+from agents.replay import Transition
+from dsmc.policies import GreedyPolicy
+from racetrack_jax import N_ACTIONS, RUNNING, EnvParams, Racetrack
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """Appendix A.1 defaults: K = 4, M = 4, clip 0.2, GAE lambda 0.9, gamma 0.99, Adam
+    actor 5e-4 and critic 1e-3, entropy weight 1e-3."""
+
+    actor_lr: float = 5e-4
+    critic_lr: float = 1e-3
+    update_every: int = 4
+    epochs: int = 4
+    clip: float = 0.2
+    gae_lambda: float = 0.9
+    gamma: float = 0.99
+    entropy: float = 1e-3
+    hidden: tuple[int, ...] = (64, 64)
+    scale_inputs: bool = True
+
+    def __post_init__(self):
+        for name in ("actor_lr", "critic_lr", "update_every", "epochs", "clip"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if not 0 <= self.gae_lambda <= 1 or not 0 < self.gamma <= 1 or self.entropy < 0:
+            raise ValueError("need gae_lambda in [0, 1], gamma in (0, 1] and entropy >= 0")
+
+
+@struct.dataclass
+class PPOState:
+    actor_params: dict
+    critic_params: dict
+    actor_opt: optax.OptState
+    critic_opt: optax.OptState
+    rollout: Transition  # the last K transitions ([K] arrays)
+    logp: jax.Array  # float32[K]: log pi_old(a | s)
+    valid: jax.Array  # bool[K]
+    episodes: jax.Array
+    considered: jax.Array  # int32[H * W]: states in updates per map cell
+    loss_sum: jax.Array
+    updates: jax.Array
+
+
+def gae(delta: jax.Array, cont: jax.Array, discount: float) -> jax.Array:
+    """A_t = delta_t + discount * cont_t * A_{t+1}, backwards over a short rollout."""
+
+    def back(next_adv, x):
+        d, c = x
+        adv = d + discount * c * next_adv
+        return adv, adv
+
+    return jax.lax.scan(back, jnp.float32(0), (delta, cont), reverse=True)[1]
+
+
+class PPO:
+    def __init__(self, env: Racetrack, env_params: EnvParams, config: PPOConfig, total_episodes: int):
+        self.env, self.env_params, self.config = env, env_params, config
+        self.total_episodes = total_episodes
+        self.update_every = config.update_every
+        scale = input_scale(env) if config.scale_inputs else None
+        self.actor = MLP(out=N_ACTIONS, hidden=config.hidden, scale=scale)
+        self.critic = MLP(out=1, hidden=config.hidden, scale=scale)
+        self.actor_opt = optax.adam(config.actor_lr)
+        self.critic_opt = optax.adam(config.critic_lr)
+
+    def init(self, key: jax.Array) -> PPOState:
+        k_actor, k_critic = jax.random.split(key)
+        dummy = jnp.zeros((1, 15))
+        actor_params = self.actor.init(k_actor, dummy)
+        critic_params = self.critic.init(k_critic, dummy)
+        k = self.config.update_every
+        pair = jnp.zeros((k, 2), jnp.int32)
+        rollout = Transition(
+            pos=pair, vel=pair, action=jnp.zeros(k, jnp.int32), next_pos=pair, next_vel=pair,
+            outcome=jnp.zeros(k, jnp.int32), region=jnp.zeros(k, jnp.int32),
+        )  # fmt: skip
+        return PPOState(
+            actor_params=actor_params,
+            critic_params=critic_params,
+            actor_opt=self.actor_opt.init(actor_params),
+            critic_opt=self.critic_opt.init(critic_params),
+            rollout=rollout,
+            logp=jnp.zeros(k),
+            valid=jnp.zeros(k, bool),
+            episodes=jnp.int32(0),
+            considered=jnp.zeros(self.env.track.grid.size, jnp.int32),
+            loss_sum=jnp.float32(0),
+            updates=jnp.int32(0),
+        )
+
+    def value(self, state: PPOState, obs: jax.Array) -> jax.Array:
+        """The critic's V(s) (the value strategy's state value)."""
+        return self.critic.apply(state.critic_params, obs)[..., 0]
+
+    def policy(self, state: PPOState) -> GreedyPolicy:
+        """The deterministic (argmax) policy that DSMC evaluates."""
+        return GreedyPolicy(apply_fn=self.actor.apply, params=state.actor_params)
+
+    def act(self, state: PPOState, obs: jax.Array, key: jax.Array) -> tuple[jax.Array, dict]:
+        """a ~ pi(. | s), with {"value": V(s), "logp": log pi(a | s)}."""
+        logits = self.actor.apply(state.actor_params, obs)
+        action = jax.random.categorical(key, logits).astype(jnp.int32)
+        logp = jax.nn.log_softmax(logits)[action]
+        return action, {"value": self.value(state, obs), "logp": logp}
+
+    def store(self, state: PPOState, item: Transition, info, region_priority, slot, active) -> PPOState:
+        """Put the transition in rollout slot ``slot`` (the step count modulo K)."""
+        rollout = jax.tree.map(
+            lambda column, value: column.at[slot].set(value.astype(column.dtype)), state.rollout, item
+        )
+        return state.replace(
+            rollout=rollout,
+            logp=state.logp.at[slot].set(info["logp"]),
+            valid=state.valid.at[slot].set(active),
+        )
+
+    def update(self, state: PPOState, key: jax.Array, active: jax.Array) -> PPOState:
+        """M epochs on the rollout (Algorithm 4 lines 7-14); steps of an idle seed are masked."""
+        cfg, env = self.config, self.env
+        item, valid = state.rollout, state.valid.astype(jnp.float32)
+        obs = env.observation(item.pos, item.vel)
+        next_obs = env.observation(item.next_pos, item.next_vel)
+        reward = outcome_reward(item.outcome, self.env_params)
+        value = self.value(state, obs)
+        next_value = jnp.where(is_terminal(item.outcome), 0.0, self.value(state, next_obs))
+        delta = (reward + cfg.gamma * next_value - value) * valid
+        cont = (item.outcome == RUNNING).astype(jnp.float32) * valid  # no credit across episodes
+        advantage = gae(delta, cont, cfg.gamma * cfg.gae_lambda)
+        returns = advantage + value
+        weight = valid / jnp.maximum(valid.sum(), 1.0)
+
+        def actor_loss(params):
+            logits = self.actor.apply(params, obs)
+            logp_all = jax.nn.log_softmax(logits)
+            logp = jnp.take_along_axis(logp_all, item.action[:, None], -1)[:, 0]
+            ratio = jnp.exp(logp - state.logp)
+            clipped = jnp.clip(ratio, 1 - cfg.clip, 1 + cfg.clip)
+            surrogate = jnp.minimum(ratio * advantage, clipped * advantage)
+            entropy = -(jnp.exp(logp_all) * logp_all).sum(-1)
+            return -jnp.sum(weight * (surrogate + cfg.entropy * entropy))
+
+        def critic_loss(params):
+            return jnp.sum(weight * (self.critic.apply(params, obs)[:, 0] - returns) ** 2)
+
+        def epoch(carry, _):
+            actor_params, critic_params, actor_opt, critic_opt = carry
+            a_loss, a_grads = jax.value_and_grad(actor_loss)(actor_params)
+            c_loss, c_grads = jax.value_and_grad(critic_loss)(critic_params)
+            a_updates, actor_opt = self.actor_opt.update(a_grads, actor_opt, actor_params)
+            c_updates, critic_opt = self.critic_opt.update(c_grads, critic_opt, critic_params)
+            carry = (
+                optax.apply_updates(actor_params, a_updates),
+                optax.apply_updates(critic_params, c_updates),
+                actor_opt,
+                critic_opt,
+            )
+            return carry, a_loss + c_loss
+
+        carry = (state.actor_params, state.critic_params, state.actor_opt, state.critic_opt)
+        (actor_params, critic_params, actor_opt, critic_opt), losses = jax.lax.scan(
+            epoch, carry, None, length=cfg.epochs
+        )
+        width = env.track.shape[1]
+        cells = item.pos[:, 0] * width + item.pos[:, 1]
+        new = state.replace(
+            actor_params=actor_params,
+            critic_params=critic_params,
+            actor_opt=actor_opt,
+            critic_opt=critic_opt,
+            valid=jnp.zeros_like(state.valid),
+            considered=state.considered.at[cells].add(state.valid.astype(jnp.int32)),
+            loss_sum=state.loss_sum + losses.mean(),
+            updates=state.updates + 1,
+        )
+        ready = jnp.any(state.valid)
+        return jax.tree.map(lambda a, b: jnp.where(ready, a, b), new, state)
+
+    def end_episode(self, state: PPOState, finished: jax.Array) -> PPOState:
+        return state.replace(episodes=state.episodes + finished)

@@ -1,0 +1,230 @@
+"""The block-compiled, seed-vmapped training loop that drives any learner, with or without
+DSMC evaluation stages (``shared/spec/design-notes.md``).
+
+All seeds advance one environment step together. A *block* ends when every seed has
+finished ``n`` episodes; a seed that is done for the block is masked (its state stays)
+until the others finish. The loop is written at the batch level: per-seed work is
+``jax.vmap``-ed inside one ``lax.while_loop``, and the global step counter is one scalar,
+so the every-K-steps gradient update sits under a real ``lax.cond`` (not a select that
+computes it on every step). Evaluation stages run between blocks, on the carry.
+
+Episodes start in a region drawn from the per-seed ``Starts`` table (a categorical over
+regions, each a fixed state): the plain baselines use the track's start cells (or every
+free cell with random restart), EID / EIDP rewrite the probabilities and add pseudo
+initial states between blocks, and each stored transition gets its region's ``priority``
+(EPR). A ``hook`` sees every transition (ESR's candidate collection).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from agents.replay import Transition
+from racetrack_jax import EnvParams, EnvState, Racetrack
+
+GAMMA = 0.99
+
+
+class Learner(Protocol):
+    """What the loop needs of a learner (``agents.dqn.DQN``, ``agents.ppo.PPO``)."""
+
+    update_every: int
+
+    def init(self, key: jax.Array) -> Any: ...
+    def act(self, state: Any, obs: jax.Array, key: jax.Array) -> tuple[jax.Array, dict]: ...
+    def store(self, state, item: Transition, info: dict, priority, slot, active) -> Any: ...
+    def update(self, state: Any, key: jax.Array, active: jax.Array) -> Any: ...
+    def end_episode(self, state: Any, finished: jax.Array) -> Any: ...
+
+
+class Hook(Protocol):
+    """Sees every transition of every seed (``dsmc.pseudo`` candidate collection)."""
+
+    def observe(
+        self, hook_state, learner, learner_state, item: Transition, info: dict, start_region, active
+    ): ...
+
+
+@struct.dataclass
+class Starts:
+    """Start regions of one seed: episode starts draw a region with probability ``prob``
+    and start in its state; transitions are stored with the region's ``priority``."""
+
+    pos: jax.Array  # int32[R, 2]
+    vel: jax.Array  # int32[R, 2]
+    prob: jax.Array  # float32[R], sums to 1
+    priority: jax.Array  # float32[R]
+
+
+def uniform_starts(pos, vel) -> Starts:
+    pos, vel = jnp.asarray(pos, jnp.int32), jnp.asarray(vel, jnp.int32)
+    n = pos.shape[0]
+    return Starts(pos=pos, vel=vel, prob=jnp.full(n, 1.0 / n), priority=jnp.ones(n))
+
+
+def default_starts(env: Racetrack, params: EnvParams) -> Starts:
+    """The task's own initial distribution: start cells at rest, or every free cell at
+    rest with random restart (the same distribution as ``Racetrack.reset``)."""
+    cells = env.track.free_cells if bool(params.random_start) else env.track.start_cells
+    return uniform_starts(cells, np.zeros_like(cells))
+
+
+@struct.dataclass
+class Carry:
+    """Everything a run carries between blocks (a checkpoint is this pytree)."""
+
+    learner: Any  # per seed
+    hook: Any  # per seed (None without stages)
+    starts: Starts  # per seed
+    env_state: EnvState  # per seed
+    region: jax.Array  # int32[S]: start region of the running episode
+    key: jax.Array  # [S] keys
+    step: jax.Array  # int32 scalar, common to all seeds
+    episodes: jax.Array  # int32 scalar: episodes each seed has finished
+
+
+def _start(env, starts: Starts, key):
+    region = jax.random.categorical(key, jnp.log(starts.prob))
+    _, state = env.reset_to(starts.pos[region], starts.vel[region])
+    return region.astype(jnp.int32), state
+
+
+class Trainer:
+    """Builds the jitted block function for one (env, params, learner, hook) combination."""
+
+    def __init__(self, env: Racetrack, env_params: EnvParams, learner: Learner, hook: Hook | None = None):
+        self.env, self.env_params, self.learner, self.hook = env, env_params, learner, hook
+
+    def init(self, key: jax.Array, n_seeds: int, starts: Starts, hook_init=None) -> Carry:
+        """A fresh carry for ``n_seeds`` seeds from one key (seed i uses fold_in(key, i))."""
+        seed_keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n_seeds))
+        init_keys, run_keys = jax.vmap(lambda k: jax.random.split(k))(seed_keys).transpose(1, 0)
+        learner = jax.vmap(self.learner.init)(init_keys)
+        hook = None if hook_init is None else jax.vmap(hook_init)(init_keys)
+        starts = jax.tree.map(lambda x: jnp.broadcast_to(x, (n_seeds, *x.shape)), starts)
+        region, env_state = jax.vmap(lambda s, k: _start(self.env, s, k))(starts, run_keys)
+        return Carry(
+            learner=learner,
+            hook=hook,
+            starts=starts,
+            env_state=env_state,
+            region=region,
+            key=run_keys,
+            step=jnp.int32(0),
+            episodes=jnp.int32(0),
+        )
+
+    def block(self, carry: Carry, n: int) -> tuple[Carry, dict]:
+        """Every seed finishes ``n`` more episodes. Returns per-seed records [S, n]:
+        discounted_return (gamma 0.99), length, outcome, region."""
+        env, params, learner, hook = self.env, self.env_params, self.learner, self.hook
+        n_seeds = carry.region.shape[0]
+
+        def seed_step(lstate, hstate, starts, env_state, region, ret, discount, count, key, records, slot):
+            active = count < n
+            key, k_act, k_noise, k_start, k_update = jax.random.split(key, 5)
+            obs = env.get_obs(env_state)
+            action, info = learner.act(lstate, obs, k_act)
+            noisy = env.sample_noise(k_noise, params)
+            _, next_state, reward, done, _ = env.step_with_noise(env_state, action, noisy, params)
+            item = Transition(
+                pos=env_state.pos,
+                vel=env_state.vel,
+                action=action,
+                next_pos=next_state.pos,
+                next_vel=next_state.vel,
+                outcome=next_state.outcome,
+                region=region,
+            )
+            lstate = learner.store(lstate, item, info, starts.priority[region], slot, active)
+            if hook is not None:
+                hstate = hook.observe(hstate, learner, lstate, item, info, region, active)
+            ret = ret + discount * reward
+            finished = active & done
+            at = jnp.minimum(count, n - 1)
+            records = {
+                name: column.at[at].set(jnp.where(finished, value, column[at]))
+                for (name, column), value in zip(
+                    records.items(), (ret, next_state.t, next_state.outcome, region), strict=True
+                )
+            }
+            lstate = learner.end_episode(lstate, finished)
+            count = count + finished
+            new_region, fresh = _start(env, starts, k_start)
+            restart = finished & (count < n)
+            keep = lambda new, old: jax.tree.map(
+                lambda a, b: jnp.where(active, a, b), new, old
+            )  # an idle seed does not move
+            env_state = jax.tree.map(
+                lambda a, b: jnp.where(restart, a, b), fresh, keep(next_state, env_state)
+            )
+            region = jnp.where(restart, new_region, region)
+            ret = jnp.where(restart, 0.0, ret)
+            discount = jnp.where(restart, 1.0, discount * GAMMA)
+            return lstate, hstate, env_state, region, ret, discount, count, key, records, k_update, active
+
+        def cond(loop):
+            return jnp.any(loop["count"] < n)
+
+        def body(loop):
+            c = loop["carry"]
+            slot = c.step % learner.update_every
+            out = jax.vmap(seed_step, in_axes=(0,) * 10 + (None,))(
+                c.learner, c.hook, c.starts, c.env_state, c.region, loop["ret"], loop["discount"],
+                loop["count"], c.key, loop["records"], slot,
+            )  # fmt: skip
+            lstate, hstate, env_state, region, ret, discount, count, key, records, k_update, active = out
+            step = c.step + 1
+            lstate = jax.lax.cond(
+                step % learner.update_every == 0,
+                lambda s: jax.vmap(learner.update)(s, k_update, active),
+                lambda s: s,
+                lstate,
+            )
+            c = c.replace(learner=lstate, hook=hstate, env_state=env_state, region=region, key=key, step=step)
+            return {"carry": c, "ret": ret, "discount": discount, "count": count, "records": records}
+
+        zeros = lambda dtype: jnp.zeros((n_seeds, n), dtype)
+        loop = {
+            "carry": carry,
+            "ret": jnp.zeros(n_seeds),
+            "discount": jnp.ones(n_seeds),
+            "count": jnp.zeros(n_seeds, jnp.int32),
+            "records": {
+                "discounted_return": zeros(jnp.float32),
+                "length": zeros(jnp.int32),
+                "outcome": zeros(jnp.int32),
+                "region": zeros(jnp.int32),
+            },
+        }
+        loop = jax.lax.while_loop(cond, body, loop)
+        carry = loop["carry"]
+        # every seed's last episode of the block has ended: start the next block afresh
+        keys = jax.vmap(jax.random.split)(carry.key)
+        region, env_state = jax.vmap(lambda s, k: _start(env, s, k))(carry.starts, keys[:, 1])
+        carry = carry.replace(env_state=env_state, region=region, key=keys[:, 0], episodes=carry.episodes + n)
+        return carry, loop["records"]
+
+
+def run_blocks(
+    trainer: Trainer, carry: Carry, blocks: int, block_episodes: int, on_block=None
+) -> tuple[Carry, dict]:
+    """Host loop: ``blocks`` jitted blocks of ``block_episodes`` episodes; ``on_block(b,
+    carry, records)`` runs between blocks (progress, snapshots, checkpoints, stages).
+    Returns the carry and the records stacked over blocks: [S, blocks * block_episodes]."""
+    block = jax.jit(trainer.block, static_argnums=1)
+    collected = []
+    for b in range(blocks):
+        carry, records = block(carry, block_episodes)
+        collected.append(jax.tree.map(np.asarray, records))
+        if on_block is not None:
+            carry = on_block(b, carry, records) or carry
+    records = (
+        {k: np.concatenate([r[k] for r in collected], axis=1) for k in collected[0]} if collected else {}
+    )
+    return carry, records
