@@ -186,21 +186,23 @@ class DQN:
         updates, opt_state = self.optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         target_params = optax.incremental_update(params, state.target_params, cfg.tau)
+        ready = active & (replay.size >= cfg.batch_size)
         if cfg.replay == "td":
-            replay = rb.set_priorities(replay, index, (jnp.abs(td) + cfg.per_eps) ** cfg.per_alpha)
+            fresh = (jnp.abs(td) + cfg.per_eps) ** cfg.per_alpha
+            replay = rb.set_priorities(replay, index, jnp.where(ready, fresh, rb.priorities(replay)[index]))
         width = self.env.track.shape[1]
         cells = item.pos[:, 0].astype(jnp.int32) * width + item.pos[:, 1].astype(jnp.int32)
-        new = state.replace(
-            params=params,
-            target_params=target_params,
-            opt_state=opt_state,
+        # select only the small parts: a select over the buffer would copy it every update
+        keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ready, a, b), new, old)
+        return state.replace(
+            params=keep(params, state.params),
+            target_params=keep(target_params, state.target_params),
+            opt_state=keep(opt_state, state.opt_state),
             replay=replay,
-            considered=state.considered.at[cells].add(1),
-            loss_sum=state.loss_sum + loss,
-            updates=state.updates + 1,
+            considered=state.considered.at[cells].add(ready.astype(jnp.int32)),
+            loss_sum=state.loss_sum + jnp.where(ready, loss, 0.0),
+            updates=state.updates + ready,
         )
-        ready = active & (replay.size >= cfg.batch_size)
-        return jax.tree.map(lambda a, b: jnp.where(ready, a, b), new, state)
 
     def end_episode(self, state: DQNState, finished: jax.Array) -> DQNState:
         """Epsilon decays once per finished episode (x eps_decay, down to eps_end)."""

@@ -173,7 +173,86 @@ def bench_dsmc(args) -> dict:
     }
 
 
-BENCHES = {"env": bench_env, "dsmc": bench_dsmc}
+def bench_train(args) -> dict:
+    """(a) bare DQN gradient step, (b) full loop per gradient step, (c) the same with 5
+    seeds vmapped, per seed, (d) PPO environment steps per second."""
+    from agents import replay as rb
+    from agents.dqn import DQN, DQNConfig
+    from agents.ppo import PPO, PPOConfig
+    from dsmc.training import Trainer, default_starts
+
+    env = Racetrack(load_track(args.map))
+    params = EnvParams(noise_prob=args.noise)
+    config = DQNConfig(capacity=1 << 20)
+    learner = DQN(env, params, config, total_episodes=100_000)
+
+    # (a) forward and backward of the Q-network on a 512 batch plus the Adam step
+    state = learner.init(jax.random.key(0))
+    batch = config.batch_size
+    obs = jax.random.normal(jax.random.key(1), (batch, 15))
+    action = jax.random.randint(jax.random.key(2), (batch,), 0, 9)
+    target = jax.random.normal(jax.random.key(3), (batch,))
+
+    @jax.jit
+    def bare_steps(params, opt_state):
+        def one(carry, _):
+            params, opt_state = carry
+
+            def loss(p):
+                q = jnp.take_along_axis(learner.q_values(p, obs), action[:, None], -1)[:, 0]
+                return jnp.mean((target - q) ** 2)
+
+            grads = jax.grad(loss)(params)
+            updates, opt_state = learner.optimizer.update(grads, opt_state, params)
+            return (jax.tree.map(jnp.add, params, updates), opt_state), None
+
+        return jax.lax.scan(one, (params, opt_state), None, length=args.updates)[0]
+
+    jax.block_until_ready(bare_steps(state.params, state.opt_state))
+    bare, _ = median_time(
+        lambda: jax.block_until_ready(bare_steps(state.params, state.opt_state)), args.repeats
+    )
+    bare_per_update = bare / args.updates
+
+    # (b), (c): the whole loop, warmed up so the buffer holds batches, per gradient step
+    def loop_cost(n_seeds, learner):
+        trainer = Trainer(env, params, learner)
+        carry = trainer.init(jax.random.key(4), n_seeds, default_starts(env, params))
+        block = jax.jit(trainer.block, static_argnums=1)
+        carry, _ = jax.block_until_ready(block(carry, args.block_episodes))  # compile, fill
+        holder = {"carry": carry}
+
+        def once():
+            before = int(holder["carry"].step)
+            holder["carry"], _ = jax.block_until_ready(block(holder["carry"], args.block_episodes))
+            holder["steps"] = int(holder["carry"].step) - before
+
+        seconds, _ = median_time(once, args.repeats)
+        return seconds, holder["steps"]
+
+    one_seconds, one_steps = loop_cost(1, learner)
+    five_seconds, five_steps = loop_cost(5, learner)
+    loop_per_update = one_seconds / (one_steps / config.update_every)
+    five_per_update_per_seed = five_seconds / (five_steps / config.update_every) / 5
+    ppo = PPO(env, params, PPOConfig(), total_episodes=100_000)
+    ppo_seconds, ppo_steps = loop_cost(1, ppo)
+    return {
+        "map": args.map,
+        "noise_prob": args.noise,
+        "replay_bytes_per_transition": sum(
+            x.dtype.itemsize * int(np.prod(x.shape[1:]))
+            for x in jax.tree.leaves(rb.replay_init(1, learner.state_dtype).data)
+        ),
+        "bare_gradient_step_seconds": bare_per_update,
+        "loop_seconds_per_gradient_step_1_seed": loop_per_update,
+        "loop_seconds_per_gradient_step_per_seed_5_seeds": five_per_update_per_seed,
+        "ratio_loop_to_bare": loop_per_update / bare_per_update,
+        "ratio_5_seeds_per_seed_to_1_seed": five_per_update_per_seed / loop_per_update,
+        "ppo_env_steps_per_second_1_seed": ppo_steps / ppo_seconds,
+    }
+
+
+BENCHES = {"env": bench_env, "dsmc": bench_dsmc, "train": bench_train}
 
 
 def parse_args(argv):
@@ -186,10 +265,14 @@ def parse_args(argv):
     parser.add_argument("--horizon", type=int, default=100, help="env: steps per jitted block")
     parser.add_argument("--repeats", type=int, default=7, help="timed repeats; the median is reported")
     parser.add_argument(
+        "--updates", type=int, default=200, help="train: gradient steps in the bare-cost scan"
+    )
+    parser.add_argument("--block-episodes", type=int, default=50, help="train: episodes per timed block")
+    parser.add_argument(
         "--seconds", type=float, default=5.0, help="time given to the reference implementation"
     )
     args = parser.parse_args(argv)
-    for name in ("batch", "horizon", "repeats"):
+    for name in ("batch", "horizon", "repeats", "updates", "block_episodes"):
         if getattr(args, name) < 1:
             parser.error(f"--{name} must be at least 1")
     if not 0.0 <= args.noise <= 1.0:

@@ -30,7 +30,7 @@ def _best_start_grp(env, learner, episodes, n_seeds=2, key=0):
 
     def on_block(b, carry, records):
         for s in range(n_seeds):
-            policy = learner.policy(jax.tree.map(lambda x: x[s], carry.learner))
+            policy = learner.policy(jax.tree.map(lambda x, s=s: x[s], carry.learner))
             grp = dsmc.exact(env, EnvParams(noise_prob=NOISE), policy).grp_at(pos, vel).mean()
             best[s] = max(best[s], float(grp))
 
