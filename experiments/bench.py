@@ -252,7 +252,53 @@ def bench_train(args) -> dict:
     }
 
 
-BENCHES = {"env": bench_env, "dsmc": bench_dsmc, "train": bench_train}
+def bench_esr(args) -> dict:
+    """The same episodes with plain DQN and with EIDP (GRP, random strategy, single cell),
+    with the statistical and with the exact engine: ESR's extra cost over the plain run."""
+    from agents.dqn import DQNConfig
+    from dsmc.esr import Run, RunConfig
+    from dsmc.stages import StageConfig
+
+    episodes, interval = args.episodes, 100
+    stage_kw = {"W": args.w, "L": interval, "U": args.u}
+
+    def timed(stage):
+        config = RunConfig(
+            map=args.map, noise=args.noise, episodes=episodes, seeds=args.seeds, stage=stage,
+            dqn=DQNConfig(capacity=min(1 << 20, episodes * 100)), snapshot_every=interval,
+        )  # fmt: skip
+        run = Run(config)
+        plan = run.plan()
+
+        def once():
+            carry = run.init(jax.random.key(0))
+            for step in plan:
+                carry, _, _ = run.call(carry, step)
+            jax.block_until_ready(carry.step)
+
+        once()  # compile every call of the plan
+        return median_time(once, args.repeats)[0]
+
+    plain = timed(StageConfig(**stage_kw))
+    smc = timed(StageConfig(method="eidp", strategy="random", limit="single", **stage_kw))
+    exact = timed(
+        StageConfig(method="eidp", strategy="random", limit="single", evaluation="exact", **stage_kw)
+    )
+    return {
+        "map": args.map,
+        "noise_prob": args.noise,
+        "episodes": episodes,
+        "seeds": args.seeds,
+        "W_L_U": [args.w, interval, args.u],
+        "plain_dqn_seconds": plain,
+        "eidp_smc_seconds": smc,
+        "eidp_exact_seconds": exact,
+        "extra_cost_smc": smc / plain - 1,
+        "extra_cost_exact": exact / plain - 1,
+    }
+
+
+BENCHES = {"env": bench_env, "dsmc": bench_dsmc, "train": bench_train, "esr": bench_esr}
 
 
 def parse_args(argv):
@@ -269,12 +315,19 @@ def parse_args(argv):
     )
     parser.add_argument("--block-episodes", type=int, default=50, help="train: episodes per timed block")
     parser.add_argument(
+        "--episodes", type=int, default=2000, help="esr: episodes per run (a multiple of 100)"
+    )
+    parser.add_argument("--u", type=int, default=500, help="esr: U, episodes between pseudo selections")
+    parser.add_argument("--seeds", type=int, default=1, help="esr: seeds per run")
+    parser.add_argument(
         "--seconds", type=float, default=5.0, help="time given to the reference implementation"
     )
     args = parser.parse_args(argv)
-    for name in ("batch", "horizon", "repeats", "updates", "block_episodes"):
+    for name in ("batch", "horizon", "repeats", "updates", "block_episodes", "episodes", "u", "seeds"):
         if getattr(args, name) < 1:
-            parser.error(f"--{name} must be at least 1")
+            parser.error(f"--{name.replace('_', '-')} must be at least 1")
+    if args.w < 0:
+        parser.error("--w must be non-negative")
     if not 0.0 <= args.noise <= 1.0:
         parser.error("--noise must lie in [0, 1]")
     if args.seconds <= 0:

@@ -1,0 +1,230 @@
+"""One training run, plain or with DSMC evaluation stages (EID, EPR) and restarts (EIDP,
+EPRP; thesis Algorithm 7), as a few jitted calls for all seeds at once.
+
+Schedule (episodes e, common to all seeds): W pre-training episodes in blocks of L with no
+stage; at e = W the first stage point (evaluate the originals, update psi; with restarts,
+select and evaluate the first pseudo set); then groups of U / L blocks, each block followed
+by the L-stage and each group by the U-stage. A group is one jitted call: a scan over its
+blocks, with the stages on the carry at the block boundaries.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from agents.dqn import DQN, DQNConfig
+from agents.ppo import PPO, PPOConfig
+from dsmc.exact import state_space
+from dsmc.pseudo import PseudoStates
+from dsmc.stages import (
+    Evaluator,
+    StageConfig,
+    eid_probs,
+    eidp_probs,
+    epr_priority,
+    eprp_priority,
+    eprp_probs,
+    psi_of,
+)
+from dsmc.training import Carry, Starts, Trainer
+from racetrack_jax import EnvParams, Racetrack, load_track
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    """A whole run: task, budget, seeds, learner hyperparameters and the stage method."""
+
+    map: str = "maze"
+    noise: float = 0.25
+    random_start: bool = False
+    max_steps: int = 100
+    episodes: int = 100_000
+    seeds: int = 5
+    stage: StageConfig = StageConfig()
+    dqn: DQNConfig = DQNConfig()
+    ppo: PPOConfig = PPOConfig()
+    snapshot_every: int = 1_000
+
+    def __post_init__(self):
+        if self.episodes < 1 or self.seeds < 1 or self.max_steps < 1:
+            raise ValueError("episodes, seeds and max_steps must be positive")
+        if not 0 <= self.noise <= 1:
+            raise ValueError(f"noise must lie in [0, 1], got {self.noise}")
+        block = self.stage.interval
+        if self.episodes % block:
+            raise ValueError(f"episodes ({self.episodes}) must be a multiple of L ({block})")
+        if self.snapshot_every % block:
+            raise ValueError(f"snapshot_every ({self.snapshot_every}) must be a multiple of L ({block})")
+
+
+class Run:
+    """Builds the environment, learner, stages and jitted calls of a RunConfig."""
+
+    def __init__(self, config: RunConfig):
+        self.config = cfg = config
+        stage = cfg.stage
+        self.env = Racetrack(load_track(cfg.map))
+        self.env_params = EnvParams(
+            noise_prob=cfg.noise, max_steps=cfg.max_steps, random_start=cfg.random_start
+        )
+        track = self.env.track
+        if stage.learner == "ppo":
+            self.learner = PPO(self.env, self.env_params, cfg.ppo, cfg.episodes)
+        else:
+            capacity = min(cfg.dqn.capacity, cfg.episodes * cfg.max_steps)
+            dqn = dataclasses.replace(cfg.dqn, replay=stage.replay, capacity=capacity)
+            self.learner = DQN(self.env, self.env_params, dqn, cfg.episodes)
+        originals = track.free_cells if cfg.random_start else track.start_cells
+        self.original_pos = originals
+        self.n_orig = len(originals)
+        self.block = stage.interval
+        self.budget = stage.pseudo_capacity(len(track.free_cells)) if stage.restarts else 0
+        self.staged = stage.staged
+        self.pseudo = None
+        if self.staged:
+            self.space = state_space(self.env, self.env_params.collision)
+            self.orig_index = self.space.index(jnp.asarray(originals), jnp.zeros_like(jnp.asarray(originals)))
+            original_mask = np.zeros(self.space.size, bool)
+            original_mask[np.asarray(self.orig_index)] = True
+            self.evaluator = Evaluator(self.env, self.env_params, self.space, stage)
+            n_sets = max(1, math.ceil(max(cfg.episodes - stage.W, 0) / stage.U) + 1)
+            self.pseudo = PseudoStates(
+                self.env, self.env_params, self.space, stage, max(self.budget, 1), n_sets, original_mask
+            )
+        self.trainer = Trainer(
+            self.env, self.env_params, self.learner, self.pseudo if stage.restarts else None
+        )
+        self._group = jax.jit(self._group_impl, static_argnames=("n_blocks", "stages", "select"))
+        self._point = jax.jit(self._stage_point)
+
+    # --- the start table ---------------------------------------------------------------
+    def initial_starts(self) -> Starts:
+        pos = np.zeros((self.n_orig + self.budget, 2), np.int32)
+        pos[: self.n_orig] = self.original_pos
+        prob = np.zeros(self.n_orig + self.budget, np.float32)
+        prob[: self.n_orig] = 1.0 / self.n_orig
+        stage = self.config.stage
+        priority = np.ones_like(prob)
+        if stage.method in ("epr", "eprp"):  # before the first evaluation, E = 0 everywhere
+            priority[:] = (1 + stage.eps_p) ** stage.alpha
+        return Starts(
+            pos=jnp.asarray(pos),
+            vel=jnp.zeros_like(jnp.asarray(pos)),
+            prob=jnp.asarray(prob),
+            priority=jnp.asarray(priority),
+        )
+
+    def refresh_starts(self, starts: Starts, hs) -> Starts:
+        """The start distribution and transition priorities after a stage (one seed)."""
+        stage = self.config.stage
+        beta = jnp.full(self.n_orig, 1.0 / self.n_orig)
+        valid = hs.pseudo >= 0
+        if stage.method == "eid":
+            return starts.replace(prob=eid_probs(hs.e_orig, beta, stage.eps_p))
+        if stage.method == "epr":
+            return starts.replace(priority=epr_priority(hs.e_orig, stage.eps_p, stage.alpha))
+        state = jnp.maximum(hs.pseudo, 0)
+        pos = starts.pos.at[self.n_orig :].set(jnp.asarray(self.space.pos)[state])
+        vel = starts.vel.at[self.n_orig :].set(jnp.asarray(self.space.vel)[state])
+        starts = starts.replace(pos=pos, vel=vel)
+        if stage.method == "eidp":
+            return starts.replace(prob=eidp_probs(hs.e_orig, beta, hs.e_pseudo, valid, hs.psi, stage.eps_p))
+        prio = eprp_priority(hs.e_orig, hs.e_pseudo, hs.psi, stage.eps_p, stage.alpha)
+        return starts.replace(prob=eprp_probs(beta, valid), priority=prio)
+
+    # --- stages (one seed; vmapped over seeds) -----------------------------------------
+    def _l_stage(self, lstate, hs, starts, key):
+        """Evaluate the original regions and update psi (Algorithm 7 lines 20-23)."""
+        e_orig = self.evaluator(self.learner.policy(lstate), self.orig_index, key)
+        stage = self.config.stage
+        hs = hs.replace(e_orig=e_orig, psi=psi_of(e_orig, stage.psi_lower, stage.psi_max))
+        return hs, self.refresh_starts(starts, hs)
+
+    def _u_stage(self, lstate, hs, starts, key):
+        """Select, top up and evaluate the next pseudo set, clear C (lines 24-31)."""
+        hs = self.pseudo.select(hs)
+        e_pseudo = self.evaluator(self.learner.policy(lstate), jnp.maximum(hs.pseudo, 0), key)
+        hs = hs.replace(e_pseudo=jnp.where(hs.pseudo >= 0, e_pseudo, 0.0))
+        return hs, self.refresh_starts(starts, hs)
+
+    def _stages(self, carry: Carry, select: bool) -> tuple[Carry, dict]:
+        keys = jax.vmap(lambda k: jax.random.split(k, 3))(carry.key)
+        hs, starts = jax.vmap(self._l_stage)(carry.learner, carry.hook, carry.starts, keys[:, 1])
+        record = {"e_orig": hs.e_orig, "psi": hs.psi}
+        if select:
+            hs, starts = jax.vmap(self._u_stage)(carry.learner, hs, starts, keys[:, 2])
+            record.update(pseudo=hs.pseudo, pseudo_qual=hs.pseudo_qual, e_pseudo=hs.e_pseudo)
+        return carry.replace(hook=hs, starts=starts, key=keys[:, 0]), record
+
+    def _stage_point(self, carry: Carry):
+        return self._stages(carry, self.config.stage.restarts)
+
+    def _group_impl(self, carry: Carry, n_blocks: int, stages: bool, select: bool):
+        def one(carry, _):
+            carry, records = self.trainer.block(carry, self.block)
+            if stages:
+                carry, stage_record = self._stages(carry, False)
+                records = {**records, **stage_record}
+            return carry, records
+
+        carry, records = jax.lax.scan(one, carry, None, length=n_blocks)
+        extra = {}
+        if select:
+            carry, extra = self._stages_select_only(carry)
+        return carry, records, extra
+
+    def _stages_select_only(self, carry):
+        keys = jax.vmap(lambda k: jax.random.split(k))(carry.key)
+        hs, starts = jax.vmap(self._u_stage)(carry.learner, carry.hook, carry.starts, keys[:, 1])
+        record = {"pseudo": hs.pseudo, "pseudo_qual": hs.pseudo_qual, "e_pseudo": hs.e_pseudo}
+        return carry.replace(hook=hs, starts=starts, key=keys[:, 0]), record
+
+    # --- the run -----------------------------------------------------------------------
+    def init(self, key: jax.Array) -> Carry:
+        hook_init = None
+        if self.staged:
+            hook_init = lambda k: self.pseudo.init(k, self.n_orig)
+        return self.trainer.init(key, self.config.seeds, self.initial_starts(), hook_init)
+
+    def plan(self) -> list[dict]:
+        """The run as a list of jitted calls, each ending at a snapshot boundary, at W, or
+        at a selection point W + kU: {"blocks", "stages", "select", "end"}; the stage point
+        at W is {"point": True, "end": W}."""
+        cfg, stage, block = self.config, self.config.stage, self.block
+        ends = set(range(cfg.snapshot_every, cfg.episodes + 1, cfg.snapshot_every)) | {cfg.episodes}
+        selections = set()
+        if self.staged:
+            ends.add(min(stage.W, cfg.episodes))
+            if stage.restarts:
+                selections = set(range(stage.W + stage.U, cfg.episodes, stage.U))
+                ends |= selections
+        calls, start = [], 0
+        for end in sorted(e for e in ends if e > 0):
+            staged_call = self.staged and start >= stage.W
+            calls.append(
+                {
+                    "blocks": (end - start) // block,
+                    "stages": staged_call,
+                    "select": end in selections,
+                    "end": end,
+                }
+            )
+            if self.staged and end == stage.W:
+                calls.append({"point": True, "end": end})
+            start = end
+        if self.staged and stage.W == 0:
+            calls.insert(0, {"point": True, "end": 0})
+        return calls
+
+    def call(self, carry: Carry, step: dict):
+        """Run one planned call: returns the carry, block records [blocks, S, L] and the
+        stage records (per block for the L-stage, once for a selection)."""
+        if step.get("point"):
+            carry, record = self._point(carry)
+            return carry, {}, record
+        return self._group(carry, n_blocks=step["blocks"], stages=step["stages"], select=step["select"])

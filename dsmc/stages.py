@@ -1,0 +1,205 @@
+"""DSMC evaluation stages (thesis sections 4.3 and 5.2, Algorithms 5-7): the run
+configuration, the start distributions p / p' / mu', the priorities delta / delta', psi,
+and the evaluation engine E(J) (statistical, the thesis's choice, or exact)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from dsmc.bounds import sample_size
+from dsmc.exact import policy_values
+from dsmc.smc import rollout_sums
+
+LEARNERS = ("dqn", "dqnpr", "ppo")
+METHODS = ("none", "eid", "epr", "eidp", "eprp")
+PROPERTIES = ("grp", "return")
+STRATEGIES = ("random", "crash", "value", "novelty")
+LIMITS = ("single", "regions2", "regions3", "max")
+ENGINES = ("smc", "exact")
+
+
+@dataclasses.dataclass(frozen=True)
+class StageConfig:
+    """One DSMC (ES / ESR) configuration; defaults from Appendix A.1.
+
+    ``method``: ``none`` (plain baseline), ``eid``, ``epr``, ``eidp``, ``eprp``; ``prop``:
+    ``grp`` or ``return`` (subscripts G and R: E(J) is then the expected return rescaled
+    from [crash reward, goal reward] to [0, 1]). ``B`` = None means |free cells| / 4;
+    ``L``, ``eps`` and ``psi_min`` = None mean 100 / 500, 0.05 / 4 (G / R) and 0.2 / 0.4
+    (DQN / PPO). ``evaluation``: ``smc`` or ``exact``.
+    """
+
+    learner: str = "dqn"
+    method: str = "none"
+    prop: str = "grp"
+    strategy: str | None = None
+    limit: str | None = None
+    W: int = 10_000
+    L: int | None = None
+    U: int = 10_000
+    B: int | None = None
+    psi_min: float | None = None
+    psi_max: float = 0.2
+    eps_p: float = 0.2
+    alpha: float = 1.0
+    crash_n: int = 5
+    eps: float | None = None
+    kappa: float = 0.05
+    evaluation: str = "smc"
+
+    def __post_init__(self):
+        for name, allowed in (
+            ("learner", LEARNERS),
+            ("method", METHODS),
+            ("prop", PROPERTIES),
+            ("evaluation", ENGINES),
+        ):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if self.method in ("epr", "eprp") and self.learner == "ppo":
+            raise ValueError(f"{self.method} needs a replay buffer: use it with dqn or dqnpr, not ppo")
+        if self.restarts:
+            if self.strategy not in STRATEGIES:
+                raise ValueError(f"{self.method} needs strategy in {STRATEGIES}, got {self.strategy!r}")
+            if self.limit not in LIMITS:
+                raise ValueError(f"{self.method} needs limit in {LIMITS}, got {self.limit!r}")
+        elif self.strategy is not None or self.limit is not None:
+            raise ValueError(
+                f"strategy and limit choose pseudo initial states; method {self.method!r} does not restart "
+                "(use eidp or eprp)"
+            )
+        if self.B is not None and self.B < 1:
+            raise ValueError(f"B must be at least 1, got {self.B}")
+        psi_min = self.psi_lower
+        if not (0 <= psi_min <= 1 and 0 <= self.psi_max <= 1 and psi_min <= 1 - self.psi_max):
+            raise ValueError(
+                f"psi bounds must lie in [0, 1] with psi_min <= 1 - psi_max, got {psi_min} and {self.psi_max}"
+            )
+        for name in ("W", "U"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be non-negative")
+        if self.interval < 1 or self.U % self.interval or self.W % self.interval:
+            raise ValueError(
+                f"W ({self.W}) and U ({self.U}) must be multiples of L ({self.interval}), L >= 1"
+            )
+        if self.restarts and self.U < self.interval:
+            raise ValueError("U must be at least L")
+        if self.crash_n < 1 or self.eps_p < 0 or self.alpha <= 0:
+            raise ValueError("need crash_n >= 1, eps_p >= 0 and alpha > 0")
+        if not 0 < self.kappa < 1 or self.error <= 0:
+            raise ValueError("need eps > 0 and kappa in (0, 1)")
+
+    @property
+    def restarts(self) -> bool:
+        return self.method in ("eidp", "eprp")
+
+    @property
+    def staged(self) -> bool:
+        return self.method != "none"
+
+    @property
+    def interval(self) -> int:
+        """L: episodes between evaluations of the original regions."""
+        return self.L if self.L is not None else (100 if self.prop == "grp" else 500)
+
+    @property
+    def error(self) -> float:
+        """eps: DSMC's error bound."""
+        return self.eps if self.eps is not None else (0.05 if self.prop == "grp" else 4.0)
+
+    @property
+    def psi_lower(self) -> float:
+        return self.psi_min if self.psi_min is not None else (0.4 if self.learner == "ppo" else 0.2)
+
+    def pseudo_capacity(self, n_free_cells: int) -> int:
+        return self.B if self.B is not None else max(1, n_free_cells // 4)
+
+    @property
+    def replay(self) -> str:
+        """The DQN replay mode this configuration implies."""
+        if self.method in ("epr", "eprp"):
+            return "region"
+        return "td" if self.learner == "dqnpr" else "uniform"
+
+
+# --- formulas -------------------------------------------------------------------------
+def psi_of(e_orig: jax.Array, psi_min: float, psi_max: float) -> jax.Array:
+    """psi = clip(mean E(J_O), psi_min, 1 - psi_max) (section 5.2)."""
+    return jnp.clip(jnp.mean(e_orig), psi_min, 1 - psi_max)
+
+
+def eid_probs(e: jax.Array, beta: jax.Array, eps_p: float, valid: jax.Array | None = None) -> jax.Array:
+    """p(J) = (1 - E(J) + eps_p) beta(J) / sum_j (1 - E(J_j) + eps_p) beta(J_j) (section 4.3.1)."""
+    weight = (1 - e + eps_p) * beta
+    if valid is not None:
+        weight = jnp.where(valid, weight, 0.0)
+    return weight / jnp.maximum(weight.sum(), 1e-30)
+
+
+def eidp_probs(e_orig, beta_orig, e_pseudo, valid_pseudo, psi, eps_p) -> jax.Array:
+    """p'(J) = (1 - psi) p(J) on original, psi p(J) on pseudo regions, p within each group
+    (section 5.2); all mass on the originals while there are no pseudo states."""
+    p_orig = eid_probs(e_orig, beta_orig, eps_p)
+    p_pseudo = eid_probs(e_pseudo, jnp.ones_like(e_pseudo), eps_p, valid_pseudo)
+    share = jnp.where(valid_pseudo.any(), psi, 0.0)
+    return jnp.concatenate([(1 - share) * p_orig, share * p_pseudo])
+
+
+def eprp_probs(mu_orig, valid_pseudo) -> jax.Array:
+    """mu'(s0): half from mu, half uniform over the pseudo states, once there are any."""
+    n_pseudo = valid_pseudo.sum()
+    share = jnp.where(n_pseudo > 0, 0.5, 0.0)
+    pseudo = jnp.where(valid_pseudo, share / jnp.maximum(n_pseudo, 1), 0.0)
+    return jnp.concatenate([(1 - share) * mu_orig, pseudo])
+
+
+def epr_priority(e: jax.Array, eps_p: float, alpha: float) -> jax.Array:
+    """delta = (1 - E(J) + eps_p)^alpha (section 4.3.2)."""
+    return (1 - e + eps_p) ** alpha
+
+
+def eprp_priority(e_orig, e_pseudo, psi, eps_p, alpha) -> jax.Array:
+    """delta' = (1 - psi) delta on original regions, psi delta on pseudo regions (section 5.2)."""
+    return jnp.concatenate(
+        [(1 - psi) * epr_priority(e_orig, eps_p, alpha), psi * epr_priority(e_pseudo, eps_p, alpha)]
+    )
+
+
+def rescaled_return(mean_return, crash_reward, goal_reward):
+    """E(J) of the R configuration: expected return mapped from [crash, goal] to [0, 1]."""
+    return jnp.clip((mean_return - crash_reward) / (goal_reward - crash_reward), 0.0, 1.0)
+
+
+# --- the evaluation engine ------------------------------------------------------------
+class Evaluator:
+    """E(J) of start states under a policy, inside the training jit (vmap it over seeds).
+
+    ``smc``: ``runs`` = sample_size(eps, kappa, range) episodes per state (rollout_sums);
+    ``exact``: backward induction over the track's reachable states (policy_values), then
+    a lookup; the same values up to the statistical error."""
+
+    def __init__(self, env, env_params, space, config: StageConfig):
+        self.env, self.env_params, self.space, self.config = env, env_params, space, config
+        value_range = 1.0 if config.prop == "grp" else float(env_params.goal_reward - env_params.crash_reward)
+        self.runs = sample_size(config.error, config.kappa, value_range)
+        self.succ, self.outcome = jnp.asarray(space.succ), jnp.asarray(space.outcome)
+        self.obs = space.observations()
+
+    def __call__(self, policy, state_index: jax.Array, key: jax.Array) -> jax.Array:
+        """float32[N]: E(J) of the states ``state_index`` (indices into the state space)."""
+        cfg, params = self.config, self.env_params
+        if cfg.evaluation == "exact":
+            grp, ret, _ = policy_values(self.succ, self.outcome, policy(self.obs), params)
+            values = (
+                grp if cfg.prop == "grp" else rescaled_return(ret, params.crash_reward, params.goal_reward)
+            )
+            return values[state_index]
+        pos = jnp.asarray(self.space.pos)[state_index]
+        vel = jnp.asarray(self.space.vel)[state_index]
+        sums = rollout_sums(self.env, params, policy, pos, vel, key, self.runs)
+        if cfg.prop == "grp":
+            return sums["goal"] / self.runs
+        return rescaled_return(sums["ret"] / self.runs, params.crash_reward, params.goal_reward)

@@ -1,0 +1,209 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dsmc.exact import state_space
+from dsmc.pseudo import crash_scores, random_scores, select_states
+from dsmc.stages import (
+    StageConfig,
+    eid_probs,
+    eidp_probs,
+    epr_priority,
+    eprp_priority,
+    eprp_probs,
+    psi_of,
+    rescaled_return,
+)
+from racetrack_jax import Racetrack, load_track
+
+
+def test_formulas():
+    e = jnp.array([0.0, 0.5, 1.0])
+    beta = jnp.array([0.5, 0.25, 0.25])
+    p = eid_probs(e, beta, 0.2)
+    w = np.array([1.2 * 0.5, 0.7 * 0.25, 0.2 * 0.25])
+    np.testing.assert_allclose(p, w / w.sum(), rtol=1e-6)
+    valid = jnp.array([True, False])
+    pp = eidp_probs(e, beta, jnp.array([0.2, 0.9]), valid, 0.3, 0.2)
+    np.testing.assert_allclose(pp[:3], 0.7 * w / w.sum(), rtol=1e-6)
+    np.testing.assert_allclose(pp[3:], [0.3, 0.0], rtol=1e-6)
+    # no pseudo states yet: everything on the originals
+    np.testing.assert_allclose(
+        eidp_probs(e, beta, jnp.zeros(2), jnp.zeros(2, bool), 0.3, 0.2)[:3], w / w.sum(), rtol=1e-6
+    )
+    mu = jnp.array([0.5, 0.5])
+    np.testing.assert_allclose(
+        eprp_probs(mu, jnp.array([True, True, False, True])), [0.25, 0.25, 1 / 6, 1 / 6, 0, 1 / 6], rtol=1e-6
+    )
+    np.testing.assert_allclose(eprp_probs(mu, jnp.zeros(3, bool)), [0.5, 0.5, 0, 0, 0])
+    np.testing.assert_allclose(epr_priority(e, 0.2, 0.5), np.sqrt([1.2, 0.7, 0.2]), rtol=1e-6)
+    d = eprp_priority(jnp.array([0.5]), jnp.array([0.0, 1.0]), 0.25, 0.2, 1.0)
+    np.testing.assert_allclose(d, [0.75 * 0.7, 0.25 * 1.2, 0.25 * 0.2], rtol=1e-6)
+    assert float(psi_of(jnp.array([0.05, 0.1]), 0.2, 0.2)) == pytest.approx(0.2)
+    assert float(psi_of(jnp.array([0.9, 1.0]), 0.2, 0.2)) == pytest.approx(0.8)
+    assert float(psi_of(jnp.array([0.4, 0.6]), 0.2, 0.2)) == pytest.approx(0.5)
+    assert float(rescaled_return(jnp.float32(40.0), -20.0, 100.0)) == pytest.approx(0.5)
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"learner": "ppo", "method": "epr"}, "needs a replay buffer"),
+        ({"method": "eid", "strategy": "random", "limit": "single"}, "does not restart"),
+        ({"method": "eidp", "limit": "single"}, "needs strategy"),
+        ({"method": "eidp", "strategy": "random"}, "needs limit"),
+        ({"method": "eidp", "strategy": "random", "limit": "single", "B": 0}, "B must be at least 1"),
+        ({"psi_min": 0.7, "psi_max": 0.5}, "psi bounds"),
+        ({"psi_min": -0.1}, "psi bounds"),
+        ({"W": 150, "L": 100}, "multiples of L"),
+        ({"method": "sometimes"}, "method must be one of"),
+    ],
+)
+def test_impossible_configs_are_rejected(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        StageConfig(**kwargs)
+
+
+def test_defaults_follow_appendix_a():
+    g = StageConfig(method="eidp", strategy="crash", limit="max")
+    r = StageConfig(method="eidp", prop="return", strategy="crash", limit="max")
+    assert (g.W, g.interval, g.U, g.error, g.kappa, g.eps_p, g.crash_n, g.psi_lower, g.psi_max) == (
+        10_000, 100, 10_000, 0.05, 0.05, 0.2, 5, 0.2, 0.2,
+    )  # fmt: skip
+    assert (r.interval, r.error) == (500, 4.0)
+    assert StageConfig(learner="ppo", method="eidp", strategy="value", limit="single").psi_lower == 0.4
+    assert g.pseudo_capacity(606) == 151
+
+
+# --- the NumPy reference of Algorithms 8-11 with the four distance limits ------------------
+def _region(cell, width, k):
+    r, c = divmod(cell, width)
+    return (r // k, c // k)
+
+
+def np_select_sorted(order, cells, feats, limit, budget, width):
+    """Walk candidates (state indices) in the given order under the distance limit."""
+    chosen = []
+    if limit == "max":
+        distinct = list(dict.fromkeys(order))
+        if not distinct:
+            return chosen
+        chosen = [distinct[0]]
+        rest = sorted(set(distinct) - {distinct[0]})
+        while rest and len(chosen) < budget:
+            dmin = [min(np.linalg.norm(feats[s] - feats[p]) for p in chosen) for s in rest]
+            best = rest[int(np.argmax(dmin))]  # first maximum: the lowest state index
+            chosen.append(best)
+            rest.remove(best)
+        return chosen
+    used_cells = set()
+    if limit in ("regions2", "regions3"):
+        k = int(limit[-1])
+        used_regions = set()
+        for s in order:
+            reg = _region(cells[s], width, k)
+            if reg not in used_regions and len(chosen) < budget:
+                chosen.append(s)
+                used_regions.add(reg)
+                used_cells.add(cells[s])
+    for s in order:
+        if cells[s] not in used_cells and s not in chosen and len(chosen) < budget:
+            chosen.append(s)
+            used_cells.add(cells[s])
+    return chosen
+
+
+@pytest.fixture(scope="module")
+def space():
+    env = Racetrack(load_track("barto-small"))
+    return env, state_space(env)
+
+
+def _stream(space, n, seed):
+    env, sp = space
+    rng = np.random.default_rng(seed)
+    # visits concentrate on a few hundred states, so states recur, as in training
+    states = rng.choice(sp.size, 300, replace=False)[rng.integers(0, 300, n)]
+    quality = rng.normal(size=n).astype(np.float32)
+    return states, quality
+
+
+def _tables(space):
+    env, sp = space
+    width = env.track.shape[1]
+    cells = sp.pos[:, 0] * width + sp.pos[:, 1]
+    feats = np.concatenate([sp.pos, sp.vel], -1).astype(np.float32)
+    return cells, feats, width, env.track.shape
+
+
+@pytest.mark.parametrize("limit", ["single", "regions2", "regions3", "max"])
+def test_value_and_novelty_selection_matches_numpy_reference(space, limit):
+    states, quality = _stream(space, 2000, 0)
+    cells, feats, width, shape = _tables(space)
+    budget = 40
+    table = np.full(space[1].size, -np.inf, np.float32)
+    np.maximum.at(table, states, quality)
+    got = np.asarray(
+        select_states(jnp.asarray(table), jnp.asarray(cells), jnp.asarray(feats), limit, budget, shape)
+    )
+    # Algorithms 10 / 11: sort the candidate list by qualification, descending
+    order = [int(states[i]) for i in sorted(range(len(states)), key=lambda i: (-quality[i], states[i]))]
+    want = np_select_sorted(order, cells, feats, limit, budget, width)
+    assert got[got >= 0].tolist() == want and len(want) == budget
+
+
+@pytest.mark.parametrize("limit", ["single", "regions2", "max"])
+def test_crash_selection_matches_numpy_reference(space, limit):
+    states, _ = _stream(space, 400, 1)
+    cells, feats, width, shape = _tables(space)
+    count = np.bincount(states, minlength=space[1].size)
+    budget = 25
+    scores = crash_scores(jnp.asarray(count), jnp.asarray(cells), shape[0] * shape[1], jax.random.key(0))
+    got = np.asarray(select_states(scores, jnp.asarray(cells), jnp.asarray(feats), limit, budget, shape))
+    got = got[got >= 0]
+    # Algorithm 9: groups are cells, sorted by size (ties: lower cell first), a random member each
+    groups = {}
+    for s in states:
+        groups.setdefault(int(cells[s]), []).append(int(s))
+    by_size = sorted(groups, key=lambda c: (-len(groups[c]), c))
+    members = {int(cells[s]): int(s) for s in got}
+    assert all(members[c] in groups[c] for c in members)  # each pick is a member of its group
+    order = [members.get(c, groups[c][0]) for c in by_size]
+    want = np_select_sorted(order, cells, feats, limit, budget, width)
+    if limit == "max":  # farthest points depend on the drawn members: compare the first pick
+        assert got[0] == want[0] and len(got) == budget
+    else:
+        assert [int(cells[s]) for s in got] == [int(cells[s]) for s in want]
+
+
+@pytest.mark.parametrize("limit", ["single", "regions2"])
+def test_random_selection_matches_numpy_reference_in_distribution(space, limit):
+    states, _ = _stream(space, 300, 2)
+    cells, feats, width, shape = _tables(space)
+    budget, trials = 20, 1500
+    rng = np.random.default_rng(5)
+    ref_hits = np.zeros(shape[0] * shape[1])
+    for _ in range(trials):
+        candidates = [int(s) for s in states if rng.random() < 0.5]  # selectCandidate
+        order = list(rng.permutation(candidates))
+        kept = [s for s in order if rng.random() < 0.5]  # the walk's coin, once per candidate
+        for s in np_select_sorted(kept, cells, feats, limit, budget, width):
+            ref_hits[cells[s]] += 1
+    ours_hits = np.zeros_like(ref_hits)
+
+    @jax.jit
+    def draw(key):
+        k1, k2 = jax.random.split(key)
+        keep = jax.random.uniform(k1, (len(states),)) < 0.5
+        count = jnp.zeros(space[1].size, jnp.int32).at[jnp.asarray(states)].add(keep.astype(jnp.int32))
+        return select_states(
+            random_scores(count, k2), jnp.asarray(cells), jnp.asarray(feats), limit, budget, shape
+        )
+
+    for key in jax.random.split(jax.random.key(9), trials):
+        picked = np.asarray(draw(key))
+        np.add.at(ours_hits, cells[picked[picked >= 0]], 1)
+    assert ours_hits.sum() == ref_hits.sum() == budget * trials
+    tv = 0.5 * np.abs(ours_hits / ours_hits.sum() - ref_hits / ref_hits.sum()).sum()
+    assert tv < 0.06, tv  # sampling noise ~0.035 here; ignoring multiplicities gives ~0.1
