@@ -46,10 +46,10 @@ def test_schedule_first_evaluation_after_w_then_every_l_and_selection_every_u():
         *[(False, e, True, e in (600, 1000)) for e in range(300, 1401, 100)],  # L-stages; U at W + kU
     ]
     carry, out = _execute(run)
-    pre_carry = out[0][3]
+    pre_carry = out[1][3]  # after the W pre-training episodes
     assert (np.asarray(pre_carry.hook.psi) == 0).all() and (np.asarray(pre_carry.hook.e_orig) == 0).all()
-    assert "e_orig" not in out[0][1]
-    assert out[1][2]["psi"].shape == (2,) and (out[1][2]["psi"] >= 0.2).all()  # psi_min after the first stage
+    assert "e_orig" not in out[1][1]
+    assert out[2][2]["psi"].shape == (2,) and (out[2][2]["psi"] >= 0.2).all()  # psi_min after the first stage
     assert out[3][1]["e_orig"].shape == (1, 2, run.n_orig)  # an evaluation after every block of L
     assert "pseudo" in out[6][2] and "pseudo" not in out[5][2]
     assert int(carry.hook.sets[0]) == 3  # at W, W + U, W + 2U
