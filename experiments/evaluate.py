@@ -1,0 +1,120 @@
+"""The thesis's protocol after training: evaluate every stored snapshot of every seed with
+the primary metric (initial GRP for G, initial return for R), keep the best, and describe
+it: global GRP / return over every free cell, the fraction of the optimal initial GRP,
+and the heatmaps (considered states, pseudo initial states)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import dsmc
+from experiments import results
+
+
+def _values(env, params, policy, pos, vel, engine, key):
+    """(GRP, return, variance) per state, exact or statistical."""
+    if engine == "exact":
+        table = dsmc.exact(env, params, policy)
+        return tuple(np.asarray(f(pos, vel)) for f in (table.grp_at, table.return_at, table.var_at))
+    result = dsmc.evaluate(env, params, policy, pos, vel, key)
+    return np.asarray(result.grp), np.asarray(result.mean_return), np.asarray(result.return_var)
+
+
+def final_evaluation(run, job, folder: Path, plan: list[dict], carry, engine: str = "exact") -> dict:
+    env, params, cfg = run.env, run.env_params, job.config
+    template = run.learner.policy(jax.tree.map(lambda x: x[0], carry.learner))
+    treedef = jax.tree.structure(template.params)
+    orig = jnp.asarray(run.original_pos)
+    orig_vel = jnp.zeros_like(orig)
+    scores, curves = [], {"episode": [], "mean_return": [], "e_orig": [], "psi": [], "pseudo_share": []}
+    pseudo_count = np.zeros((cfg.seeds, env.track.grid.size))
+    key = jax.random.key(1)
+    for i, step in enumerate(plan):
+        with np.load(folder / f"call-{i:04d}.npz") as data:
+            arrays = {k: data[k] for k in data.files}
+        if "rec_region" in arrays:
+            blocks = arrays["rec_discounted_return"]  # [blocks, S, L]
+            for b in range(blocks.shape[0]):
+                curves["episode"].append(step["end"] - (blocks.shape[0] - 1 - b) * run.block)
+                curves["mean_return"].append(blocks[b].mean(-1))
+                curves["pseudo_share"].append((arrays["rec_region"][b] >= run.n_orig).mean(-1))
+                if "rec_e_orig" in arrays:
+                    curves["e_orig"].append(arrays["rec_e_orig"][b].mean(-1))
+                    curves["psi"].append(arrays["rec_psi"][b])
+        if "stage_pseudo" in arrays:
+            width = env.track.shape[1]
+            for s, states in enumerate(arrays["stage_pseudo"]):
+                states = states[states >= 0]
+                cells = run.space.pos[states, 0] * width + run.space.pos[states, 1]
+                np.add.at(pseudo_count[s], cells, 1)
+        if step.get("point"):
+            continue
+        leaves = [arrays[f"param{j:03d}"] for j in range(treedef.num_leaves)]
+        for s in range(cfg.seeds):
+            policy = template.replace(params=jax.tree.unflatten(treedef, [x[s] for x in leaves]))
+            key, sub = jax.random.split(key)
+            grp, ret, var = _values(env, params, policy, orig, orig_vel, engine, sub)
+            scores.append(
+                {
+                    "call": i,
+                    "seed": s,
+                    "episode": step["end"],
+                    "grp": grp.mean(),
+                    "ret": ret.mean(),
+                    "var": var.mean(),
+                    "policy": policy,
+                }
+            )
+    metric = "grp" if cfg.stage.prop == "grp" else "ret"
+    best = max(scores, key=lambda r: (r[metric], r["grp"]))
+    free = jnp.asarray(env.track.free_cells)
+    g_grp, g_ret, _ = _values(env, params, best["policy"], free, jnp.zeros_like(free), engine, key)
+    optimal = dsmc.optimal(env, params)
+    optimal_initial = float(np.asarray(optimal.grp_at(orig, orig_vel)).mean())
+    height, width = env.track.shape
+    global_grp = np.full(height * width, np.nan)
+    global_ret = np.full(height * width, np.nan)
+    flat = np.asarray(free[:, 0] * width + free[:, 1])
+    global_grp[flat], global_ret[flat] = g_grp, g_ret
+    considered = np.asarray(carry.learner.considered)[best["seed"]]
+    results.atomic_savez(
+        folder / "best.npz",
+        global_grp=global_grp.reshape(height, width),
+        global_return=global_ret.reshape(height, width),
+        considered=considered.reshape(height, width).astype(float),
+        pseudo_count=pseudo_count[best["seed"]].reshape(height, width),
+    )
+    results.atomic_savez(folder / "curves.npz", **{k: np.asarray(v) for k, v in curves.items() if v})
+    stage = cfg.stage
+    row = {
+        "agent": job.agent,
+        "map": job.map,
+        "noise": cfg.noise,
+        "learner": stage.learner,
+        "method": stage.method,
+        "prop": stage.prop,
+        "strategy": stage.strategy or "",
+        "limit": stage.limit or "",
+        "seeds": cfg.seeds,
+        "episodes": cfg.episodes,
+        "best_seed": best["seed"],
+        "best_episode": best["episode"],
+        "initial_grp": float(best["grp"]),
+        "initial_return": float(best["ret"]),
+        "initial_var": float(best["var"]),
+        "global_grp": float(np.mean(g_grp)),
+        "global_return": float(np.mean(g_ret)),
+        "optimal_initial_grp": optimal_initial,
+        "initial_grp_of_optimal": float(best["grp"]) / optimal_initial
+        if optimal_initial > 0
+        else float("nan"),
+        "final_eval": engine,
+    }
+    per_seed = {}
+    for r in scores:
+        per_seed.setdefault(r["seed"], []).append(float(r[metric]))
+    return {"row": row, "best_by_seed": {str(s): max(v) for s, v in per_seed.items()}}

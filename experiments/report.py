@@ -1,0 +1,185 @@
+"""Figures (PNG and PDF) and a Markdown report of a sweep's results folder.
+
+    python -m experiments.report runs/
+
+Figures: best initial GRP per agent type against the baselines per map (thesis Figures
+6.1, 6.2); initial return and variance (6.12-6.15); global GRP / return, considered-states
+and pseudo heatmaps of the best agents (6.3-6.11); learning curves (returns, E(J_O), psi,
+share of pseudo starts).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from experiments import results  # noqa: E402
+from racetrack_jax import load_track  # noqa: E402
+from racetrack_jax.render import draw_heatmap  # noqa: E402
+
+
+def _save(fig, folder: Path, name: str) -> str:
+    for suffix in (".png", ".pdf"):
+        tmp = folder / f".{name}.tmp{suffix}"
+        fig.savefig(tmp, dpi=130, bbox_inches="tight")
+        tmp.replace(folder / f"{name}{suffix}")
+    plt.close(fig)
+    return f"figures/{name}.png"
+
+
+def _bars(rows, maps, column, title, folder, name):
+    fig, axes = plt.subplots(1, len(maps), figsize=(5 * len(maps), 3.6), squeeze=False)
+    for ax, map_name in zip(axes[0], maps, strict=True):
+        sub = [r for r in rows if r["map"] == map_name]
+        labels = [r["agent"] for r in sub]
+        values = [float(r[column]) for r in sub]
+        colours = ["#7f8c8d" if r["method"] == "none" else "#2980b9" for r in sub]
+        ax.barh(labels, values, color=colours)
+        ax.set_title(map_name)
+        ax.set_xlabel(column.replace("_", " "))
+        ax.invert_yaxis()
+    fig.suptitle(title)
+    return _save(fig, folder, name)
+
+
+def _curves(out: Path, rows, map_name, folder):
+    fig, axes = plt.subplots(1, 3, figsize=(15, 3.4))
+    for row in rows:
+        if row["map"] != map_name:
+            continue
+        path = out / _slug(out, row) / "curves.npz"
+        if not path.exists():
+            continue
+        with np.load(path) as c:
+            episode = c["episode"]
+            axes[0].plot(episode, c["mean_return"].mean(-1), label=row["agent"])
+            if "e_orig" in c:
+                n = len(c["e_orig"])
+                axes[1].plot(episode[-n:], c["e_orig"].mean(-1), label=f"{row['agent']} E(J_O)")
+                axes[1].plot(episode[-n:], c["psi"].mean(-1), "--", label=f"{row['agent']} psi")
+            axes[2].plot(episode, c["pseudo_share"].mean(-1), label=row["agent"])
+    for ax, title in zip(
+        axes,
+        ("mean discounted return per block", "evaluations and psi", "share of pseudo starts"),
+        strict=True,
+    ):
+        ax.set_title(title)
+        ax.set_xlabel("episode")
+    for ax in axes[:2]:
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize="x-small")
+    return _save(fig, folder, f"curves_{map_name}")
+
+
+def _slug(out: Path, row) -> str:
+    grid = json.loads((out / "sweep.json").read_text())
+    for slug, job in grid["jobs"].items():
+        if job["agent"] == row["agent"] and job["map"] == row["map"]:
+            return slug
+    raise KeyError(row["agent"])
+
+
+def _heatmaps(out: Path, row, folder: Path) -> list[str]:
+    track = load_track(row["map"])
+    with np.load(out / _slug(out, row) / "best.npz") as best:
+        maps = {k: best[k] for k in best.files}
+    names = []
+    base = f"{row['agent']}_{row['map']}".replace(" ", "_").replace("=", "")
+    for key, title, label in (
+        ("global_grp", "global GRP", "GRP"),
+        ("global_return", "global return", "return"),
+        ("considered", "considered states", "count"),
+        ("pseudo_count", "pseudo initial states", "count"),
+    ):
+        values = maps[key]
+        if key == "pseudo_count" and not np.nansum(values):
+            continue
+        fig, ax = plt.subplots(figsize=(max(4, track.shape[1] / 4), max(3, track.shape[0] / 4)))
+        vmin, vmax = (0, 1) if key == "global_grp" else (None, None)
+        draw_heatmap(
+            track, values, ax=ax, title=f"{row['agent']}: {title}", label=label, vmin=vmin, vmax=vmax
+        )
+        names.append(_save(fig, folder, f"heat_{key}_{base}"))
+    return names
+
+
+def build_report(out: Path) -> Path:
+    """Draw every figure of the results folder ``out`` and write ``out/report.md``."""
+    out = Path(out)
+    table = out / "results.csv"
+    if not table.exists():
+        raise FileNotFoundError(f"{table} does not exist: run the sweep first")
+    rows = results.read_table(table)
+    folder = out / "figures"
+    folder.mkdir(parents=True, exist_ok=True)
+    maps = list(dict.fromkeys(r["map"] for r in rows))
+    lines = ["# DSMC ESR sweep report", "", f"Results: `{table}` ({len(rows)} runs).", ""]
+    columns = [
+        "agent",
+        "map",
+        "initial_grp",
+        "initial_grp_of_optimal",
+        "initial_return",
+        "initial_var",
+        "global_grp",
+        "global_return",
+        "best_seed",
+        "best_episode",
+    ]
+    lines += ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    for r in rows:
+        cells = [
+            r[c] if c in ("agent", "map", "best_seed", "best_episode") else f"{float(r[c]):.3f}"
+            for c in columns
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "## Initial GRP of the best agents",
+        "",
+        f"![initial GRP]({_bars(rows, maps, 'initial_grp', 'initial GRP (best snapshot)', folder, 'initial_grp')})",
+        "",
+    ]
+    lines += [
+        f"![initial return]({_bars(rows, maps, 'initial_return', 'initial return', folder, 'initial_return')})",
+        "",
+    ]
+    lines += [
+        f"![initial variance]({_bars(rows, maps, 'initial_var', 'initial return variance', folder, 'initial_var')})",
+        "",
+    ]
+    lines += ["## Learning curves", ""]
+    for map_name in maps:
+        lines += [f"![curves {map_name}]({_curves(out, rows, map_name, folder)})", ""]
+    lines += ["## Heatmaps of the best agents", ""]
+    for r in rows:
+        lines += (
+            [f"### {r['agent']} on {r['map']}", ""] + [f"![]({p})" for p in _heatmaps(out, r, folder)] + [""]
+        )
+    path = out / "report.md"
+    results.atomic_write_bytes(path, "\n".join(lines).encode())
+    return path
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) != 1:
+        print("usage: python -m experiments.report DIR", file=sys.stderr)
+        return 2
+    try:
+        print(build_report(Path(argv[0])))
+    except FileNotFoundError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,323 @@
+"""Run a grid of agent types x maps x seeds (thesis chapter 6), resumably, then evaluate
+every stored policy, keep the best per agent type and map, and write the report.
+
+    python -m experiments.sweep --preset quick
+    python -m experiments.sweep --preset thesis-g --dry-run
+
+All seeds of one (agent type, map) train in one vmapped process; re-running the same
+command skips finished runs and resumes unfinished ones from their last finished call.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib.resources
+import itertools
+import json
+import re
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from agents.dqn import DQNConfig
+from agents.ppo import PPOConfig
+from dsmc.esr import Run, RunConfig
+from dsmc.stages import StageConfig
+from experiments import results
+from racetrack_jax import TrackError, load_track
+
+RUN_KEYS = {"episodes", "seeds", "snapshot_every", "random_start", "max_steps"}
+STAGE_KEYS = {f.name for f in dataclasses.fields(StageConfig)}
+DQN_KEYS = {f.name for f in dataclasses.fields(DQNConfig)} - {"replay"}
+PPO_KEYS = {f.name for f in dataclasses.fields(PPOConfig)}
+
+
+class SweepError(ValueError):
+    """Bad input: the message names the problem; the command exits with status 2."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Job:
+    agent: str
+    map: str
+    config: RunConfig
+
+    @property
+    def slug(self) -> str:
+        return re.sub(r"[^A-Za-z0-9.=-]+", "_", f"{self.agent}__{self.map}").strip("_")
+
+
+# --- presets ------------------------------------------------------------------------------
+def preset_names() -> list[str]:
+    folder = importlib.resources.files("experiments") / "presets"
+    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
+
+
+def load_preset(name_or_path: str) -> dict:
+    path = Path(name_or_path)
+    if path.suffix == ".toml" and path.is_file():
+        text, source = path.read_text(), str(path)
+    else:
+        if name_or_path not in preset_names():
+            raise SweepError(f"unknown preset {name_or_path!r}; presets: {', '.join(preset_names())}")
+        resource = importlib.resources.files("experiments") / "presets" / f"{name_or_path}.toml"
+        text, source = resource.read_text(), f"preset {name_or_path}"
+    try:
+        preset = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise SweepError(f"{source}: malformed TOML: {err}") from err
+    for key in ("maps", "agents"):
+        if not isinstance(preset.get(key), list) or not preset[key]:
+            raise SweepError(f"{source}: needs a non-empty [[{key}]] list")
+    return preset
+
+
+def _expand(agent: dict) -> list[dict]:
+    """An agent entry whose values are lists stands for their product (name: a template)."""
+    grid = {k: v for k, v in agent.items() if isinstance(v, list)}
+    out = []
+    for values in itertools.product(*grid.values()) if grid else [()]:
+        entry = {**agent, **dict(zip(grid, values, strict=True))}
+        entry["name"] = str(agent.get("name", "agent")).format(**entry)
+        out.append(entry)
+    return out
+
+
+def build_jobs(
+    preset: dict, maps: list[str] | None = None, seeds: int | None = None, episodes: int | None = None
+) -> list[Job]:
+    known_noise = {m.get("name"): float(m.get("noise", 0.25)) for m in preset["maps"]}
+    if maps is None:
+        map_list = list(known_noise.items())
+    else:
+        map_list = []
+        for item in maps:
+            name, _, noise = item.partition(":")
+            map_list.append((name, float(noise) if noise else known_noise.get(name, 0.25)))
+    for name, _ in map_list:
+        try:
+            load_track(name)
+        except TrackError as err:
+            raise SweepError(str(err)) from err
+    base = {k: preset[k] for k in RUN_KEYS if k in preset}
+    if seeds is not None:
+        base["seeds"] = seeds
+    if episodes is not None:
+        base["episodes"] = episodes
+    jobs, names = [], set()
+    for raw in preset["agents"]:
+        for agent in _expand(raw):
+            unknown = set(agent) - {"name"} - STAGE_KEYS - DQN_KEYS - PPO_KEYS
+            if unknown:
+                raise SweepError(f"agent {agent['name']!r}: unknown settings {sorted(unknown)}")
+            if agent["name"] in names:
+                raise SweepError(f"two agents are named {agent['name']!r}")
+            names.add(agent["name"])
+
+            def pick(keys, section, agent=agent):
+                return {**preset.get(section, {}), **{k: v for k, v in agent.items() if k in keys}}
+
+            try:
+                stage = StageConfig(**pick(STAGE_KEYS, "stage"))
+                dqn = DQNConfig(**pick(DQN_KEYS, "dqn"))
+                ppo = PPOConfig(**pick(PPO_KEYS, "ppo"))
+                for map_name, noise in map_list:
+                    config = RunConfig(map=map_name, noise=noise, stage=stage, dqn=dqn, ppo=ppo, **base)
+                    jobs.append(Job(agent=agent["name"], map=map_name, config=config))
+            except (TypeError, ValueError) as err:
+                raise SweepError(f"agent {agent['name']!r}: {err}") from err
+    return jobs
+
+
+def config_dict(config: RunConfig) -> dict:
+    return json.loads(json.dumps(dataclasses.asdict(config)))
+
+
+# --- progress -------------------------------------------------------------------------------
+class Progress:
+    """One line per finished call on a terminal (quiet otherwise); always the run's log."""
+
+    def __init__(self, log: Path, label: str, total: int):
+        self.log, self.label, self.total = log, label, total
+        self.tty = sys.stderr.isatty()
+        self.start = time.perf_counter()
+
+    def update(self, done: int, first_done: int, note: str) -> None:
+        elapsed = time.perf_counter() - self.start
+        rate = (done - first_done) / elapsed if elapsed > 0 and done > first_done else 0.0
+        eta = (self.total - done) / rate if rate else float("nan")
+        line = f"{self.label}: {done}/{self.total} episodes {note} ETA {eta:.0f}s"
+        with open(self.log, "a") as f:
+            f.write(f"{time.strftime('%H:%M:%S')} {line}\n")
+        if self.tty:
+            print(f"\r\033[K{line}", end="" if done < self.total else "\n", file=sys.stderr, flush=True)
+
+
+# --- one run ---------------------------------------------------------------------------------
+def run_job(job: Job, out: Path, final_eval: str = "exact", label: str = "") -> dict:
+    folder = out / job.slug
+    summary_path = folder / "summary.json"
+    if summary_path.exists():
+        return json.loads(summary_path.read_text())
+    folder.mkdir(parents=True, exist_ok=True)
+    config_path = folder / "config.json"
+    wanted = {"agent": job.agent, **config_dict(job.config)}
+    if config_path.exists() and json.loads(config_path.read_text()) != wanted:
+        raise SweepError(f"{folder} holds a run of a different configuration")
+    results.atomic_write_json(config_path, wanted)
+    run = Run(job.config)
+    plan = run.plan()
+    carry = run.init(jax.random.key(0))
+    done = 0
+    checkpoint = folder / "checkpoint.npz"
+    if checkpoint.exists():
+        carry, extra = results.load_pytree(checkpoint, carry)
+        done = int(extra["calls"])
+    progress = Progress(folder / "log.txt", label or job.slug, job.config.episodes)
+    first = plan[done - 1]["end"] if done else 0
+    started = time.perf_counter()
+    for i in range(done, len(plan)):
+        carry, records, stage_records = run.call(carry, plan[i])
+        arrays = {f"rec_{k}": np.asarray(v) for k, v in records.items()}
+        arrays |= {f"stage_{k}": np.asarray(v) for k, v in stage_records.items()}
+        params = jax.tree.leaves(run.learner.policy(carry.learner).params)
+        arrays |= {f"param{j:03d}": np.asarray(p) for j, p in enumerate(params)}
+        results.atomic_savez(folder / f"call-{i:04d}.npz", **arrays)
+        results.save_pytree(checkpoint, carry, calls=np.int64(i + 1))
+        note = ""
+        if "rec_e_orig" in arrays:
+            note = f"E(J_O) {arrays['rec_e_orig'][-1].mean():.3f} psi {arrays['rec_psi'][-1].mean():.2f}"
+        progress.update(plan[i]["end"], first, note)
+    from experiments.evaluate import final_evaluation
+
+    summary = final_evaluation(run, job, folder, plan, carry, engine=final_eval)
+    summary["train_seconds_this_process"] = time.perf_counter() - started
+    results.atomic_write_json(summary_path, summary)
+    return summary
+
+
+# --- dry run ----------------------------------------------------------------------------------
+def estimate(jobs: list[Job]) -> list[float]:
+    """Seconds per job from one timed block (and one stage point) of each distinct
+    (learner, method, map) on this machine. Early blocks are cheaper than late ones
+    (short crashing episodes), so this is a rough lower estimate."""
+    measured = {}
+    costs = []
+    for job in jobs:
+        cfg = job.config
+        key = (cfg.stage.learner, cfg.stage.method, cfg.stage.evaluation, cfg.map, cfg.seeds)
+        if key not in measured:
+            block = cfg.stage.interval
+            stage = dataclasses.replace(cfg.stage, W=block, U=block)
+            probe = Run(dataclasses.replace(cfg, episodes=2 * block, stage=stage, snapshot_every=block))
+            carry = probe.init(jax.random.key(0))
+            plan = probe.plan()
+            timings = {}
+            for step in plan + plan:  # second pass: compiled
+                t = time.perf_counter()
+                carry, _, _ = probe.call(carry, step)
+                jax.block_until_ready(carry.step)
+                timings[json.dumps(step, sort_keys=True)] = time.perf_counter() - t
+            block_s = min(v for k, v in timings.items() if '"blocks"' in k)
+            point_s = max((v for k, v in timings.items() if '"point"' in k), default=0.0)
+            measured[key] = (block_s, point_s)
+        block_s, point_s = measured[key]
+        n_blocks = cfg.episodes // cfg.stage.interval
+        n_points = (
+            0 if not cfg.stage.staged else 1 + max(cfg.episodes - cfg.stage.W, 0) // max(cfg.stage.U, 1)
+        )
+        costs.append(n_blocks * block_s + n_points * point_s)
+    return costs
+
+
+# --- the command -----------------------------------------------------------------------------
+def parse_args(argv):
+    parser = argparse.ArgumentParser(
+        prog="python -m experiments.sweep",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument(
+        "--preset",
+        default="quick",
+        help=f"preset name ({', '.join(preset_names())}) or a .toml file (default quick)",
+    )
+    parser.add_argument(
+        "--maps", help="comma-separated maps, each optionally NAME:NOISE (default: the preset's)"
+    )
+    parser.add_argument("--seeds", type=int, help="seeds per agent type and map (default: the preset's)")
+    parser.add_argument("--episodes", type=int, help="training episodes per run (default: the preset's)")
+    parser.add_argument("--out", type=Path, default=Path("runs"), help="results folder (default runs/)")
+    parser.add_argument(
+        "--dry-run", action="store_true", help="print the grid and a measured cost estimate, run nothing"
+    )
+    parser.add_argument(
+        "--final-eval",
+        choices=("exact", "smc"),
+        default="exact",
+        help="engine of the final evaluation (default exact)",
+    )
+    parser.add_argument("--no-report", action="store_true", help="skip building the report at the end")
+    args = parser.parse_args(argv)
+    if args.seeds is not None and args.seeds < 1:
+        parser.error("--seeds must be at least 1")
+    if args.episodes is not None and args.episodes < 1:
+        parser.error("--episodes must be at least 1")
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        preset = load_preset(args.preset)
+        maps = args.maps.split(",") if args.maps else None
+        jobs = build_jobs(preset, maps, args.seeds, args.episodes)
+        grid = {
+            "preset": args.preset,
+            "jobs": {j.slug: {"agent": j.agent, **config_dict(j.config)} for j in jobs},
+        }
+        if args.dry_run:
+            costs = estimate(jobs)
+            print(f"{'agent':<44} {'map':<16} {'seeds':>5} {'episodes':>9} {'est. hours':>10}")
+            for job, cost in zip(jobs, costs, strict=True):
+                print(
+                    f"{job.agent:<44} {job.map:<16} {job.config.seeds:>5} {job.config.episodes:>9} {cost / 3600:>10.2f}"
+                )
+            print(f"{len(jobs)} runs, estimated {sum(costs) / 3600:.1f} hours in total on this machine")
+            return 0
+        sweep_file = args.out / "sweep.json"
+        if sweep_file.exists():
+            stored = json.loads(sweep_file.read_text())
+            for slug, job in grid["jobs"].items():
+                if slug in stored.get("jobs", {}) and stored["jobs"][slug] != job:
+                    raise SweepError(
+                        f"{args.out} holds results of a different config for {slug}; use another --out"
+                    )
+            grid["jobs"] = {**stored.get("jobs", {}), **grid["jobs"]}
+        results.atomic_write_json(sweep_file, grid)
+        rows = []
+        for k, job in enumerate(jobs):
+            summary = run_job(
+                job, args.out, args.final_eval, label=f"[{k + 1}/{len(jobs)}] {job.agent} @ {job.map}"
+            )
+            rows.append(summary["row"])
+            results.write_table(args.out / "results.csv", rows)
+    except SweepError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    if not args.no_report:
+        from experiments.report import build_report
+
+        path = build_report(args.out)
+        print(f"report: {path}")
+    print(f"results: {args.out / 'results.csv'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
