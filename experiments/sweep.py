@@ -49,7 +49,8 @@ class Job:
 
     @property
     def slug(self) -> str:
-        return re.sub(r"[^A-Za-z0-9.=-]+", "_", f"{self.agent}__{self.map}").strip("_")
+        clean = lambda text: re.sub(r"[^A-Za-z0-9.=-]+", "_", text).strip("_")
+        return f"{clean(self.agent)}__{clean(self.map)}"
 
 
 # --- presets ------------------------------------------------------------------------------

@@ -1,0 +1,105 @@
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from experiments import sweep
+
+TINY = Path(__file__).parent / "data" / "tiny.toml"
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _sweep(*args, timeout=600):
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    return subprocess.run(
+        [sys.executable, "-m", "experiments.sweep", *args], capture_output=True, text=True, timeout=timeout, env=env
+    )
+
+
+def _rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_presets_expand_to_the_thesis_grids():
+    g = sweep.build_jobs(sweep.load_preset("thesis-g"))
+    assert len(g) == 3 * (2 + 2 * 16)
+    assert {j.config.seeds for j in g} == {5} and {j.config.episodes for j in g} == {100_000}
+    assert {(j.map, j.config.noise) for j in g} == {("river-deadend", 0.5), ("maze", 0.25), ("hansen-bigger", 0.25)}
+    r = sweep.build_jobs(sweep.load_preset("thesis-r"))
+    staged = [j for j in r if j.config.stage.staged]
+    assert {j.config.stage.interval for j in staged} == {500} and {j.config.stage.error for j in staged} == {4.0}
+    ppo = sweep.build_jobs(sweep.load_preset("thesis-ppo"))
+    assert len(ppo) == 3 * (4 + 64) and {j.config.stage.psi_lower for j in ppo} == {0.4}
+    es = sweep.build_jobs(sweep.load_preset("es"))
+    assert all(j.config.random_start for j in es) and {j.config.stage.method for j in es} == {"none", "eid", "epr"}
+    assert {j.slug for j in g}.__len__() == len(g)
+
+
+def test_sweep_resumes_after_sigkill_with_the_same_table(tmp_path):
+    whole = tmp_path / "whole"
+    done = _sweep("--preset", str(TINY), "--out", str(whole), "--no-report")
+    assert done.returncode == 0, done.stderr
+    killed = tmp_path / "killed"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "experiments.sweep", "--preset", str(TINY), "--out", str(killed), "--no-report"],
+        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    deadline = time.time() + 300
+    while time.time() < deadline and not list(killed.glob("EIDP*/call-0001.npz")):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert (killed / "DQN__barto-small" / "summary.json").exists()
+    assert not (killed / "EIDP-G_crash_single__barto-small" / "summary.json").exists()
+    again = _sweep("--preset", str(TINY), "--out", str(killed), "--no-report")
+    assert again.returncode == 0, again.stderr
+    assert _rows(killed / "results.csv") == _rows(whole / "results.csv")
+    # a third run skips everything and changes nothing
+    before = (killed / "results.csv").read_bytes()
+    assert _sweep("--preset", str(TINY), "--out", str(killed), "--no-report").returncode == 0
+    assert (killed / "results.csv").read_bytes() == before
+    # the report builds from the results folder
+    report = subprocess.run([sys.executable, "-m", "experiments.report", str(killed)], capture_output=True, text=True, env=env)
+    assert report.returncode == 0, report.stderr
+    text = (killed / "report.md").read_text()
+    assert "figures/initial_grp.png" in text and (killed / "figures" / "initial_grp.pdf").exists()
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--preset", "nonsense"], "unknown preset 'nonsense'"),
+        (["--preset", str(TINY), "--maps", "atlantis"], "unknown map 'atlantis'"),
+        (["--preset", str(TINY), "--episodes", "150"], "must be a multiple of L"),
+        (["--preset", str(TINY), "--seeds", "0"], "--seeds must be at least 1"),
+    ],
+)
+def test_bad_input_exits_2_with_a_message(tmp_path, args, message):
+    result = _sweep(*args, "--out", str(tmp_path / "out"), timeout=120)
+    assert result.returncode == 2 and message in result.stderr
+    assert not (tmp_path / "out" / "results.csv").exists()
+
+
+def test_malformed_preset_and_unknown_strategy(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("episodes = [\n")
+    result = _sweep("--preset", str(bad), "--out", str(tmp_path / "o"), timeout=120)
+    assert result.returncode == 2 and "malformed TOML" in result.stderr
+    bad.write_text(TINY.read_text().replace('strategy = ["crash"]', 'strategy = ["teleport"]'))
+    result = _sweep("--preset", str(bad), "--out", str(tmp_path / "o"), timeout=120)
+    assert result.returncode == 2 and "strategy in" in result.stderr
+
+
+def test_out_holding_a_different_config_is_refused(tmp_path):
+    out = tmp_path / "out"
+    first = sweep.build_jobs(sweep.load_preset(str(TINY)))
+    sweep.results.atomic_write_json(out / "sweep.json", {"preset": "x", "jobs": {first[0].slug: {"agent": "other"}}})
+    result = _sweep("--preset", str(TINY), "--out", str(out), timeout=120)
+    assert result.returncode == 2 and "holds results of a different config" in result.stderr
