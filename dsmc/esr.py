@@ -49,6 +49,7 @@ class RunConfig:
     dqn: DQNConfig = DQNConfig()
     ppo: PPOConfig = PPOConfig()
     snapshot_every: int = 1_000
+    shard_seeds: bool = False  # lay the seed axis over the local devices
 
     def __post_init__(self):
         if self.episodes < 1 or self.seeds < 1 or self.max_steps < 1:
@@ -189,7 +190,9 @@ class Run:
         hook_init = None
         if self.staged:
             hook_init = lambda k: self.pseudo.init(k, self.n_orig)
-        return self.trainer.init(key, self.config.seeds, self.initial_starts(), hook_init)
+        return self.trainer.init(
+            key, self.config.seeds, self.initial_starts(), hook_init, shard=self.config.shard_seeds
+        )
 
     def plan(self) -> list[dict]:
         """The run as a list of jitted calls, each ending at a snapshot boundary, at W, or

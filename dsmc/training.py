@@ -94,21 +94,39 @@ def _start(env, starts: Starts, key):
     return region.astype(jnp.int32), state
 
 
+def shard_seeds(tree, n_seeds: int):
+    """Lay the seed axis (every leaf's leading axis; scalars are replicated) over all
+    local devices when they divide it, so that jitted blocks run the seeds in parallel
+    (on CPU: ``XLA_FLAGS=--xla_force_host_platform_device_count=N``). Otherwise as is.
+    On a 2-core CPU this measured slower than one device (the seeds synchronise at every
+    environment step), so it is opt-in; it is meant for several accelerators."""
+    devices = jax.local_devices()
+    if len(devices) < 2 or n_seeds % len(devices):
+        return tree
+    mesh = jax.sharding.Mesh(np.array(devices), ("seed",))
+    by_seed = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seed"))
+    replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    return jax.tree.map(lambda x: jax.device_put(x, by_seed if jnp.ndim(x) else replicated), tree)
+
+
 class Trainer:
     """Builds the jitted block function for one (env, params, learner, hook) combination."""
 
     def __init__(self, env: Racetrack, env_params: EnvParams, learner: Learner, hook: Hook | None = None):
         self.env, self.env_params, self.learner, self.hook = env, env_params, learner, hook
 
-    def init(self, key: jax.Array, n_seeds: int, starts: Starts, hook_init=None) -> Carry:
-        """A fresh carry for ``n_seeds`` seeds from one key (seed i uses fold_in(key, i))."""
+    def init(
+        self, key: jax.Array, n_seeds: int, starts: Starts, hook_init=None, shard: bool = False
+    ) -> Carry:
+        """A fresh carry for ``n_seeds`` seeds from one key (seed i uses fold_in(key, i));
+        ``shard`` lays the seed axis over the local devices (``shard_seeds``)."""
         seed_keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n_seeds))
         init_keys, run_keys = jax.vmap(lambda k: jax.random.split(k))(seed_keys).transpose(1, 0)
         learner = jax.vmap(self.learner.init)(init_keys)
         hook = None if hook_init is None else jax.vmap(hook_init)(init_keys)
         starts = jax.tree.map(lambda x: jnp.broadcast_to(x, (n_seeds, *x.shape)), starts)
         region, env_state = jax.vmap(lambda s, k: _start(self.env, s, k))(starts, run_keys)
-        return Carry(
+        carry = Carry(
             learner=learner,
             hook=hook,
             starts=starts,
@@ -118,6 +136,7 @@ class Trainer:
             step=jnp.int32(0),
             episodes=jnp.int32(0),
         )
+        return shard_seeds(carry, n_seeds) if shard else carry
 
     def block(self, carry: Carry, n: int) -> tuple[Carry, dict]:
         """Every seed finishes ``n`` more episodes. Returns per-seed records [S, n]:

@@ -203,10 +203,11 @@ def run_job(job: Job, out: Path, final_eval: str = "exact", label: str = "") -> 
 
 
 # --- dry run ----------------------------------------------------------------------------------
-def estimate(jobs: list[Job]) -> list[float]:
-    """Seconds per job from one timed block (and one stage point) of each distinct
-    (learner, method, map) on this machine. Early blocks are cheaper than late ones
-    (short crashing episodes), so this is a rough lower estimate."""
+def estimate(jobs: list[Job]) -> list[tuple[float, float]]:
+    """(low, high) seconds per job, timed on this machine: one compiled block (and stage
+    point) of each distinct (learner, method, engine, map, seeds) gives the seconds per
+    environment step of all seeds; low assumes the whole run keeps the measured (early,
+    short) episode length, high assumes every episode runs to max_steps."""
     measured = {}
     costs = []
     for job in jobs:
@@ -218,21 +219,26 @@ def estimate(jobs: list[Job]) -> list[float]:
             probe = Run(dataclasses.replace(cfg, episodes=2 * block, stage=stage, snapshot_every=block))
             carry = probe.init(jax.random.key(0))
             plan = probe.plan()
-            timings = {}
-            for step in plan + plan:  # second pass: compiled
-                t = time.perf_counter()
+            per_step, point = [], [0.0]
+            for k, step in enumerate(plan + plan):  # the second pass runs compiled code
+                before, t = int(carry.step), time.perf_counter()
                 carry, _, _ = probe.call(carry, step)
                 jax.block_until_ready(carry.step)
-                timings[json.dumps(step, sort_keys=True)] = time.perf_counter() - t
-            block_s = min(v for k, v in timings.items() if '"blocks"' in k)
-            point_s = max((v for k, v in timings.items() if '"point"' in k), default=0.0)
-            measured[key] = (block_s, point_s)
-        block_s, point_s = measured[key]
-        n_blocks = cfg.episodes // cfg.stage.interval
+                seconds = time.perf_counter() - t
+                if k >= len(plan):
+                    if step.get("point"):
+                        point.append(seconds)
+                    else:
+                        per_step.append((seconds, (int(carry.step) - before) / (step["blocks"] * block)))
+            seconds, length = min(per_step)
+            measured[key] = (seconds / (block * length), length, max(point))
+        step_s, length, point_s = measured[key]
         n_points = (
             0 if not cfg.stage.staged else 1 + max(cfg.episodes - cfg.stage.W, 0) // max(cfg.stage.U, 1)
         )
-        costs.append(n_blocks * block_s + n_points * point_s)
+        low = cfg.episodes * length * step_s + n_points * point_s
+        high = cfg.episodes * cfg.max_steps * step_s + n_points * point_s
+        costs.append((low, high))
     return costs
 
 
@@ -264,6 +270,11 @@ def parse_args(argv):
         help="engine of the final evaluation (default exact)",
     )
     parser.add_argument("--no-report", action="store_true", help="skip building the report at the end")
+    parser.add_argument(
+        "--shard-seeds",
+        action="store_true",
+        help="lay each run's seed axis over all local JAX devices (when they divide the seeds)",
+    )
     args = parser.parse_args(argv)
     if args.seeds is not None and args.seeds < 1:
         parser.error("--seeds must be at least 1")
@@ -278,6 +289,10 @@ def main(argv=None) -> int:
         preset = load_preset(args.preset)
         maps = args.maps.split(",") if args.maps else None
         jobs = build_jobs(preset, maps, args.seeds, args.episodes)
+        if args.shard_seeds:
+            jobs = [
+                dataclasses.replace(j, config=dataclasses.replace(j.config, shard_seeds=True)) for j in jobs
+            ]
         grid = {
             "preset": args.preset,
             "jobs": {j.slug: {"agent": j.agent, **config_dict(j.config)} for j in jobs},

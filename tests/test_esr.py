@@ -116,3 +116,31 @@ def test_statistical_and_exact_engines_agree(prop):
     e_smc = np.asarray(jax.jit(smc.__call__)(policy, states, jax.random.key(0)))
     tolerance = 0.1 if prop == "grp" else 0.1
     assert (np.abs(e_exact - e_smc) <= tolerance).mean() >= 0.94
+
+
+def test_seed_axis_sharded_over_two_host_devices_gives_the_same_run(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = tmp_path / "sharded.py"
+    script.write_text(
+        "import dataclasses, sys, jax, numpy as np\n"
+        "sys.path.insert(0, sys.argv[2])\n"
+        "from test_esr import _run, _execute\n"
+        "run = _run(episodes=300, method='eidp', strategy='value', limit='regions2', seeds=2)\n"
+        "run.config = dataclasses.replace(run.config, shard_seeds=sys.argv[3] == '1')\n"
+        "carry, out = _execute(run)\n"
+        "assert len(carry.region.sharding.device_set) == (2 if sys.argv[3] == '1' else 1)\n"
+        "np.savez(sys.argv[1], *[r['discounted_return'] for _, r, _, _ in out if r], e=carry.hook.e_orig)\n"
+    )
+    tests = str(Path(__file__).parent)
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    for flag in ("0", "1"):
+        done = subprocess.run([sys.executable, str(script), str(tmp_path / f"r{flag}.npz"), tests, flag], env=env, capture_output=True, text=True)
+        assert done.returncode == 0, done.stderr[-2000:]
+    a, b = np.load(tmp_path / "r0.npz"), np.load(tmp_path / "r1.npz")
+    assert a.files == b.files
+    for name in a.files:
+        np.testing.assert_allclose(a[name], b[name], rtol=1e-4, atol=1e-4)

@@ -17,7 +17,11 @@ ROOT = Path(__file__).resolve().parents[1]
 def _sweep(*args, timeout=600):
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     return subprocess.run(
-        [sys.executable, "-m", "experiments.sweep", *args], capture_output=True, text=True, timeout=timeout, env=env
+        [sys.executable, "-m", "experiments.sweep", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
     )
 
 
@@ -30,14 +34,24 @@ def test_presets_expand_to_the_thesis_grids():
     g = sweep.build_jobs(sweep.load_preset("thesis-g"))
     assert len(g) == 3 * (2 + 2 * 16)
     assert {j.config.seeds for j in g} == {5} and {j.config.episodes for j in g} == {100_000}
-    assert {(j.map, j.config.noise) for j in g} == {("river-deadend", 0.5), ("maze", 0.25), ("hansen-bigger", 0.25)}
+    assert {(j.map, j.config.noise) for j in g} == {
+        ("river-deadend", 0.5),
+        ("maze", 0.25),
+        ("hansen-bigger", 0.25),
+    }
     r = sweep.build_jobs(sweep.load_preset("thesis-r"))
     staged = [j for j in r if j.config.stage.staged]
-    assert {j.config.stage.interval for j in staged} == {500} and {j.config.stage.error for j in staged} == {4.0}
+    assert {j.config.stage.interval for j in staged} == {500} and {j.config.stage.error for j in staged} == {
+        4.0
+    }
     ppo = sweep.build_jobs(sweep.load_preset("thesis-ppo"))
     assert len(ppo) == 3 * (4 + 64) and {j.config.stage.psi_lower for j in ppo} == {0.4}
     es = sweep.build_jobs(sweep.load_preset("es"))
-    assert all(j.config.random_start for j in es) and {j.config.stage.method for j in es} == {"none", "eid", "epr"}
+    assert all(j.config.random_start for j in es) and {j.config.stage.method for j in es} == {
+        "none",
+        "eid",
+        "epr",
+    }
     assert {j.slug for j in g}.__len__() == len(g)
 
 
@@ -66,7 +80,9 @@ def test_sweep_resumes_after_sigkill_with_the_same_table(tmp_path):
     assert _sweep("--preset", str(TINY), "--out", str(killed), "--no-report").returncode == 0
     assert (killed / "results.csv").read_bytes() == before
     # the report builds from the results folder
-    report = subprocess.run([sys.executable, "-m", "experiments.report", str(killed)], capture_output=True, text=True, env=env)
+    report = subprocess.run(
+        [sys.executable, "-m", "experiments.report", str(killed)], capture_output=True, text=True, env=env
+    )
     assert report.returncode == 0, report.stderr
     text = (killed / "report.md").read_text()
     assert "figures/initial_grp.png" in text and (killed / "figures" / "initial_grp.pdf").exists()
@@ -100,6 +116,8 @@ def test_malformed_preset_and_unknown_strategy(tmp_path):
 def test_out_holding_a_different_config_is_refused(tmp_path):
     out = tmp_path / "out"
     first = sweep.build_jobs(sweep.load_preset(str(TINY)))
-    sweep.results.atomic_write_json(out / "sweep.json", {"preset": "x", "jobs": {first[0].slug: {"agent": "other"}}})
+    sweep.results.atomic_write_json(
+        out / "sweep.json", {"preset": "x", "jobs": {first[0].slug: {"agent": "other"}}}
+    )
     result = _sweep("--preset", str(TINY), "--out", str(out), timeout=120)
     assert result.returncode == 2 and "holds results of a different config" in result.stderr
