@@ -202,6 +202,23 @@ def run_job(job: Job, out: Path, final_eval: str = "exact", label: str = "") -> 
     return summary
 
 
+def run_on_ray(jobs: list[Job], out: Path, final_eval: str, address: str | None) -> list[dict]:
+    """Each (agent type, map) run as a Ray task on an existing cluster; the same folders and
+    skip / resume rules (``out`` must be a path every node sees). Results in job order."""
+    try:
+        import ray
+    except ImportError as err:
+        raise SweepError("--executor ray needs Ray: pip install '.[ray]'") from err
+    ray.init(address=address or "auto", ignore_reinit_error=True, log_to_driver=False)
+    task = ray.remote(num_cpus=1)(run_job)
+    try:
+        return ray.get(
+            [task.remote(job, out.resolve(), final_eval, f"{job.agent} @ {job.map}") for job in jobs]
+        )
+    finally:
+        ray.shutdown()
+
+
 # --- dry run ----------------------------------------------------------------------------------
 def estimate(jobs: list[Job]) -> list[tuple[float, float]]:
     """(low, high) seconds per job, timed on this machine: one compiled block (and stage
@@ -270,6 +287,15 @@ def parse_args(argv):
         help="engine of the final evaluation (default exact)",
     )
     parser.add_argument("--no-report", action="store_true", help="skip building the report at the end")
+    parser.add_argument(
+        "--executor",
+        choices=("local", "ray"),
+        default="local",
+        help="local: runs one after another in this process; ray: one Ray task per run (pip install .[ray])",
+    )
+    parser.add_argument(
+        "--address", help="Ray cluster address (default: connect to a running cluster, 'auto')"
+    )
     parser.add_argument(
         "--shard-seeds",
         action="store_true",

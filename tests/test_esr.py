@@ -138,7 +138,12 @@ def test_seed_axis_sharded_over_two_host_devices_gives_the_same_run(tmp_path):
     tests = str(Path(__file__).parent)
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
     for flag in ("0", "1"):
-        done = subprocess.run([sys.executable, str(script), str(tmp_path / f"r{flag}.npz"), tests, flag], env=env, capture_output=True, text=True)
+        done = subprocess.run(
+            [sys.executable, str(script), str(tmp_path / f"r{flag}.npz"), tests, flag],
+            env=env,
+            capture_output=True,
+            text=True,
+        )
         assert done.returncode == 0, done.stderr[-2000:]
     a, b = np.load(tmp_path / "r0.npz"), np.load(tmp_path / "r1.npz")
     assert a.files == b.files

@@ -121,3 +121,48 @@ def test_out_holding_a_different_config_is_refused(tmp_path):
     )
     result = _sweep("--preset", str(TINY), "--out", str(out), timeout=120)
     assert result.returncode == 2 and "holds results of a different config" in result.stderr
+
+
+def test_ray_executor_on_a_local_cluster(tmp_path):
+    ray = pytest.importorskip("ray")
+    context = ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        address = context.address_info["address"]
+        out = tmp_path / "ray"
+        result = _sweep(
+            "--preset",
+            str(TINY),
+            "--out",
+            str(out),
+            "--executor",
+            "ray",
+            "--address",
+            address,
+            "--no-report",
+            "--episodes",
+            "200",
+        )
+        assert result.returncode == 0, result.stderr[-3000:]
+        rows = _rows(out / "results.csv")
+        assert [r["agent"] for r in rows] == ["DQN", "EIDP-G crash single"]
+        local = _sweep(
+            "--preset", str(TINY), "--out", str(tmp_path / "local"), "--no-report", "--episodes", "200"
+        )
+        assert local.returncode == 0, local.stderr
+        assert rows == _rows(tmp_path / "local" / "results.csv")  # same results, same layout
+        again = _sweep(
+            "--preset",
+            str(TINY),
+            "--out",
+            str(out),
+            "--executor",
+            "ray",
+            "--address",
+            address,
+            "--no-report",
+            "--episodes",
+            "200",
+        )
+        assert again.returncode == 0 and _rows(out / "results.csv") == rows  # finished runs are skipped
+    finally:
+        ray.shutdown()
