@@ -153,37 +153,34 @@ class Run:
         hs = hs.replace(e_pseudo=jnp.where(hs.pseudo >= 0, e_pseudo, 0.0))
         return hs, self.refresh_starts(starts, hs)
 
-    def _stages(self, carry: Carry, select: bool) -> tuple[Carry, dict]:
+    def _stages(self, carry: Carry, evaluate: bool, select: bool) -> tuple[Carry, dict]:
+        """The L-stage (``evaluate``), then the U-stage (``select``), for all seeds."""
         keys = jax.vmap(lambda k: jax.random.split(k, 3))(carry.key)
-        hs, starts = jax.vmap(self._l_stage)(carry.learner, carry.hook, carry.starts, keys[:, 1])
-        record = {"e_orig": hs.e_orig, "psi": hs.psi}
+        hs, starts, record = carry.hook, carry.starts, {}
+        if evaluate:
+            hs, starts = jax.vmap(self._l_stage)(carry.learner, hs, starts, keys[:, 1])
+            record.update(e_orig=hs.e_orig, psi=hs.psi)
         if select:
             hs, starts = jax.vmap(self._u_stage)(carry.learner, hs, starts, keys[:, 2])
             record.update(pseudo=hs.pseudo, pseudo_qual=hs.pseudo_qual, e_pseudo=hs.e_pseudo)
         return carry.replace(hook=hs, starts=starts, key=keys[:, 0]), record
 
     def _stage_point(self, carry: Carry):
-        return self._stages(carry, self.config.stage.restarts)
+        return self._stages(carry, True, self.config.stage.restarts)
 
     def _group_impl(self, carry: Carry, n_blocks: int, stages: bool, select: bool):
         def one(carry, _):
             carry, records = self.trainer.block(carry, self.block)
             if stages:
-                carry, stage_record = self._stages(carry, False)
+                carry, stage_record = self._stages(carry, True, False)
                 records = {**records, **stage_record}
             return carry, records
 
         carry, records = jax.lax.scan(one, carry, None, length=n_blocks)
         extra = {}
         if select:
-            carry, extra = self._stages_select_only(carry)
+            carry, extra = self._stages(carry, False, True)
         return carry, records, extra
-
-    def _stages_select_only(self, carry):
-        keys = jax.vmap(lambda k: jax.random.split(k))(carry.key)
-        hs, starts = jax.vmap(self._u_stage)(carry.learner, carry.hook, carry.starts, keys[:, 1])
-        record = {"pseudo": hs.pseudo, "pseudo_qual": hs.pseudo_qual, "e_pseudo": hs.e_pseudo}
-        return carry.replace(hook=hs, starts=starts, key=keys[:, 0]), record
 
     # --- the run -----------------------------------------------------------------------
     def init(self, key: jax.Array) -> Carry:

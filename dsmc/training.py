@@ -4,9 +4,10 @@ DSMC evaluation stages (``shared/spec/design-notes.md``).
 All seeds advance one environment step together. A *block* ends when every seed has
 finished ``n`` episodes; a seed that is done for the block is masked (its state stays)
 until the others finish. The loop is written at the batch level: per-seed work is
-``jax.vmap``-ed inside one ``lax.while_loop``, and the global step counter is one scalar,
-so the every-K-steps gradient update sits under a real ``lax.cond`` (not a select that
-computes it on every step). Evaluation stages run between blocks, on the carry.
+``jax.vmap``-ed inside one ``lax.while_loop`` whose body is K environment steps (a
+``lax.scan``) followed by the gradient update: the every-K-steps cadence is the loop's
+structure, common to all seeds, so the update is never a select computed on every step
+(nor a cond). The step counter is one scalar. Evaluation stages run between blocks.
 
 Episodes start in a region drawn from the per-seed ``Starts`` table (a categorical over
 regions, each a fixed state): the plain baselines use the track's start cells (or every
@@ -190,23 +191,26 @@ class Trainer:
         def cond(loop):
             return jnp.any(loop["count"] < n)
 
-        def body(loop):
+        def env_step(loop, slot):
             c = loop["carry"]
-            slot = c.step % learner.update_every
             out = jax.vmap(seed_step, in_axes=(0,) * 10 + (None,))(
                 c.learner, c.hook, c.starts, c.env_state, c.region, loop["ret"], loop["discount"],
                 loop["count"], c.key, loop["records"], slot,
             )  # fmt: skip
             lstate, hstate, env_state, region, ret, discount, count, key, records, k_update, active = out
-            step = c.step + 1
-            lstate = jax.lax.cond(
-                step % learner.update_every == 0,
-                lambda s: jax.vmap(learner.update)(s, k_update, active),
-                lambda s: s,
-                lstate,
+            c = c.replace(
+                learner=lstate, hook=hstate, env_state=env_state, region=region, key=key, step=c.step + 1
             )
-            c = c.replace(learner=lstate, hook=hstate, env_state=env_state, region=region, key=key, step=step)
-            return {"carry": c, "ret": ret, "discount": discount, "count": count, "records": records}
+            loop = {"carry": c, "ret": ret, "discount": discount, "count": count, "records": records}
+            return loop, (k_update, active)
+
+        def body(loop):
+            # K environment steps, then the gradient update of every seed still active:
+            # the update cadence is part of the loop's structure, so no cond is needed
+            loop, (k_update, active) = jax.lax.scan(env_step, loop, jnp.arange(learner.update_every))
+            c = loop["carry"]
+            lstate = jax.vmap(learner.update)(c.learner, k_update[-1], active[-1])
+            return {**loop, "carry": c.replace(learner=lstate)}
 
         zeros = lambda dtype: jnp.zeros((n_seeds, n), dtype)
         loop = {

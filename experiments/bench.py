@@ -315,9 +315,10 @@ def parse_args(argv):
     )
     parser.add_argument("--block-episodes", type=int, default=50, help="train: episodes per timed block")
     parser.add_argument(
-        "--episodes", type=int, default=2000, help="esr: episodes per run (a multiple of 100)"
+        "--episodes", type=int, default=5000, help="esr: episodes per run (a multiple of 100)"
     )
-    parser.add_argument("--u", type=int, default=500, help="esr: U, episodes between pseudo selections")
+    parser.add_argument("--w", type=int, default=1000, help="esr: W, pre-training episodes")
+    parser.add_argument("--u", type=int, default=2000, help="esr: U, episodes between pseudo selections")
     parser.add_argument("--seeds", type=int, default=1, help="esr: seeds per run")
     parser.add_argument(
         "--seconds", type=float, default=5.0, help="time given to the reference implementation"

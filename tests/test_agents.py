@@ -64,14 +64,19 @@ def test_dqnpr_learns(env):
 def test_ppo_beats_the_random_policy(env):
     params = EnvParams(noise_prob=NOISE, random_start=True)
     learner = PPO(env, params, PPOConfig(), total_episodes=3000)
-    best, _, _ = _best_start_grp(env, learner, 3000)
-    pos, vel = dsmc.start_states(env)
-    rand = np.random.default_rng(0).integers(0, 9, dsmc.state_space(env).size)
-    random_grp = dsmc.exact(
-        env, EnvParams(noise_prob=NOISE), dsmc.TablePolicy(dsmc.state_space(env).index, jnp.asarray(rand))
+    best, _, records = _best_start_grp(env, learner, 3000, n_seeds=4)
+    space = dsmc.state_space(env)
+    rand = np.random.default_rng(0).integers(0, 9, space.size)
+    random_policy = dsmc.exact(
+        env, EnvParams(noise_prob=NOISE), dsmc.TablePolicy(space.index, jnp.asarray(rand))
     )
-    assert float(random_grp.grp_at(pos, vel).mean()) < 0.01
-    assert best.max() > 0.5, best
+    pos, vel = dsmc.start_states(env)
+    assert float(random_policy.grp_at(pos, vel).mean()) < 0.01
+    free, rest = dsmc.free_states(env)
+    random_return = float(random_policy.return_at(free, rest).mean())  # the random-restart task
+    late = records["discounted_return"][:, -300:].mean(1)
+    assert (late > random_return + 10).all(), (late, random_return)  # every seed, clearly
+    assert best.max() > 0.5, best  # and one reaches the goal from the start line
 
 
 def test_same_seed_gives_identical_records(env):
