@@ -259,6 +259,16 @@ def estimate(jobs: list[Job]) -> list[tuple[float, float]]:
     return costs
 
 
+def print_estimate(jobs: list[Job], costs: list[tuple[float, float]]) -> None:
+    print(f"{'agent':<44} {'map':<16} {'seeds':>5} {'episodes':>9} {'hours (low-high)':>17}")
+    for job, (low, high) in zip(jobs, costs, strict=True):
+        hours = f"{low / 3600:.2f}-{high / 3600:.2f}"
+        print(f"{job.agent:<44} {job.map:<16} {job.config.seeds:>5} {job.config.episodes:>9} {hours:>17}")
+    low, high = (sum(c[i] for c in costs) / 3600 for i in (0, 1))
+    print(f"{len(jobs)} runs, estimated {low:.1f} to {high:.1f} hours in total on this machine")
+    print("(low: episodes as short as when training starts; high: every episode lasts max_steps)")
+
+
 # --- the command -----------------------------------------------------------------------------
 def parse_args(argv):
     parser = argparse.ArgumentParser(
@@ -324,13 +334,7 @@ def main(argv=None) -> int:
             "jobs": {j.slug: {"agent": j.agent, **config_dict(j.config)} for j in jobs},
         }
         if args.dry_run:
-            costs = estimate(jobs)
-            print(f"{'agent':<44} {'map':<16} {'seeds':>5} {'episodes':>9} {'est. hours':>10}")
-            for job, cost in zip(jobs, costs, strict=True):
-                print(
-                    f"{job.agent:<44} {job.map:<16} {job.config.seeds:>5} {job.config.episodes:>9} {cost / 3600:>10.2f}"
-                )
-            print(f"{len(jobs)} runs, estimated {sum(costs) / 3600:.1f} hours in total on this machine")
+            print_estimate(jobs, estimate(jobs))
             return 0
         sweep_file = args.out / "sweep.json"
         if sweep_file.exists():

@@ -1,5 +1,6 @@
 import csv
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -166,3 +167,14 @@ def test_ray_executor_on_a_local_cluster(tmp_path):
         assert again.returncode == 0 and _rows(out / "results.csv") == rows  # finished runs are skipped
     finally:
         ray.shutdown()
+
+
+def test_dry_run_prints_the_grid_and_a_measured_estimate(tmp_path):
+    result = _sweep("--preset", str(TINY), "--out", str(tmp_path / "o"), "--dry-run", timeout=300)
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.splitlines()
+    assert lines[0].split()[:2] == ["agent", "map"]
+    assert any(line.startswith("DQN") and "barto-small" in line for line in lines)
+    low, high = map(float, re.search(r"estimated ([\d.]+) to ([\d.]+) hours", result.stdout).groups())
+    assert 0 <= low <= high
+    assert not (tmp_path / "o").exists()  # a dry run writes nothing
