@@ -228,3 +228,22 @@ class Run:
             carry, record = self._point(carry)
             return carry, {}, record
         return self._group(carry, n_blocks=step["blocks"], stages=step["stages"], select=step["select"])
+
+
+def train(config: RunConfig, key: jax.Array) -> tuple[Carry, dict]:
+    """A whole run, ``config.seeds`` seeds vmapped: the final carry and the records of every
+    call, concatenated along the episode axis ([S, episodes] for the per-episode ones)."""
+    run = Run(config)
+    carry = run.init(key)
+    episodes, stages = [], []
+    for step in run.plan():
+        carry, records, extra = run.call(carry, step)
+        if records:
+            episodes.append(
+                {k: np.asarray(records[k]) for k in ("discounted_return", "length", "outcome", "region")}
+            )
+        stages.append(jax.tree.map(np.asarray, extra))
+    per_episode = {
+        k: np.concatenate([np.concatenate(list(r[k]), axis=-1) for r in episodes], -1) for k in episodes[0]
+    }
+    return carry, {**per_episode, "stages": stages}

@@ -149,3 +149,14 @@ def test_seed_axis_sharded_over_two_host_devices_gives_the_same_run(tmp_path):
     assert a.files == b.files
     for name in a.files:
         np.testing.assert_allclose(a[name], b[name], rtol=1e-4, atol=1e-4)
+
+
+def test_train_runs_a_whole_config_as_a_pure_function_of_its_key():
+    import agents
+
+    config = _run(episodes=200, method="eid").config
+    carry, records = agents.train(config, jax.random.key(5))
+    again_carry, again = agents.train(config, jax.random.key(5))
+    assert records["discounted_return"].shape == (2, 200)
+    np.testing.assert_array_equal(records["discounted_return"], again["discounted_return"])
+    assert int(carry.episodes) == 200
