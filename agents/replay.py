@@ -6,11 +6,14 @@ transition takes 4 x 2 state entries + action + outcome + start region (int32) b
 14 bytes with int8 states (maps up to 127 cells a side), 22 with int16, plus 4 for the
 leaf of the sum tree and 4 more for its inner nodes when prioritized.
 
-The sum tree is our own (about 40 lines): the thesis stores each new transition with a
-priority computed by the caller (the TD error for DQNPR, the start region's evaluation for
-EPR), and it must stay exact after millions of updates; flashbax's prioritised buffer
-gives new items the running maximum priority and keeps whole observation trajectories,
-so every write would need a second priority pass and about 8x the memory.
+The sum tree is our own (about 40 lines). flashbax 0.1.3's prioritised flat buffer was
+checked: it is correct by its own rule (a new item gets the running maximum priority), but
+the thesis stores each new transition with a priority the caller computes (the TD error for
+DQNPR, the start region's evaluation for EPR), which would cost a second priority write per
+step; its flat buffer pairs consecutive adds into transitions (our start-anywhere episodes
+need explicit next states); and under vmap over 5 seeds on this 2-core CPU the replay work
+of one gradient step (4 adds, a 512 sample, 512 priority updates) took 2.25 ms with flashbax
+against 1.45 ms with this tree.
 """
 
 from __future__ import annotations
