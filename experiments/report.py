@@ -10,7 +10,6 @@ share of pseudo starts).
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
@@ -54,7 +53,7 @@ def _curves(out: Path, rows, map_name, folder):
     for row in rows:
         if row["map"] != map_name:
             continue
-        path = out / _slug(out, row) / "curves.npz"
+        path = out / results.run_slug(row["agent"], row["map"]) / "curves.npz"
         if not path.exists():
             continue
         with np.load(path) as c:
@@ -78,17 +77,9 @@ def _curves(out: Path, rows, map_name, folder):
     return _save(fig, folder, f"curves_{map_name}")
 
 
-def _slug(out: Path, row) -> str:
-    grid = json.loads((out / "sweep.json").read_text())
-    for slug, job in grid["jobs"].items():
-        if job["agent"] == row["agent"] and job["map"] == row["map"]:
-            return slug
-    raise KeyError(row["agent"])
-
-
 def _heatmaps(out: Path, row, folder: Path) -> list[str]:
     track = load_track(row["map"])
-    with np.load(out / _slug(out, row) / "best.npz") as best:
+    with np.load(out / results.run_slug(row["agent"], row["map"]) / "best.npz") as best:
         maps = {k: best[k] for k in best.files}
     names = []
     base = f"{row['agent']}_{row['map']}".replace(" ", "_").replace("=", "")

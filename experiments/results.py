@@ -18,10 +18,17 @@ import csv
 import io
 import json
 import os
+import re
 from pathlib import Path
 
 import jax
 import numpy as np
+
+
+def run_slug(agent: str, map_name: str) -> str:
+    """The folder name of the run of ``agent`` on ``map_name``."""
+    clean = lambda text: re.sub(r"[^A-Za-z0-9.=-]+", "_", text).strip("_")
+    return f"{clean(agent)}__{clean(map_name)}"
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:

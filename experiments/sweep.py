@@ -15,7 +15,6 @@ import dataclasses
 import importlib.resources
 import itertools
 import json
-import re
 import sys
 import time
 import tomllib
@@ -29,6 +28,8 @@ from agents.ppo import PPOConfig
 from dsmc.esr import Run, RunConfig
 from dsmc.stages import StageConfig
 from experiments import results
+from experiments.evaluate import final_evaluation
+from experiments.report import build_report
 from racetrack_jax import TrackError, load_track
 
 RUN_KEYS = {"episodes", "seeds", "snapshot_every", "random_start", "max_steps"}
@@ -49,8 +50,7 @@ class Job:
 
     @property
     def slug(self) -> str:
-        clean = lambda text: re.sub(r"[^A-Za-z0-9.=-]+", "_", text).strip("_")
-        return f"{clean(self.agent)}__{clean(self.map)}"
+        return results.run_slug(self.agent, self.map)
 
 
 # --- presets ------------------------------------------------------------------------------
@@ -194,8 +194,6 @@ def run_job(job: Job, out: Path, final_eval: str = "exact", label: str = "") -> 
         if "rec_e_orig" in arrays:
             note = f"E(J_O) {arrays['rec_e_orig'][-1].mean():.3f} psi {arrays['rec_psi'][-1].mean():.2f}"
         progress.update(plan[i]["end"], first, note)
-    from experiments.evaluate import final_evaluation
-
     summary = final_evaluation(run, job, folder, plan, carry, engine=final_eval)
     summary["train_seconds_this_process"] = time.perf_counter() - started
     results.atomic_write_json(summary_path, summary)
@@ -357,8 +355,6 @@ def main(argv=None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     if not args.no_report:
-        from experiments.report import build_report
-
         path = build_report(args.out)
         print(f"report: {path}")
     print(f"results: {args.out / 'results.csv'}")

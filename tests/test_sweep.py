@@ -130,19 +130,9 @@ def test_ray_executor_on_a_local_cluster(tmp_path):
     try:
         address = context.address_info["address"]
         out = tmp_path / "ray"
-        result = _sweep(
-            "--preset",
-            str(TINY),
-            "--out",
-            str(out),
-            "--executor",
-            "ray",
-            "--address",
-            address,
-            "--no-report",
-            "--episodes",
-            "200",
-        )
+        on_ray = ["--preset", str(TINY), "--out", str(out), "--executor", "ray", "--address", address]
+        on_ray += ["--no-report", "--episodes", "200"]
+        result = _sweep(*on_ray)
         assert result.returncode == 0, result.stderr[-3000:]
         rows = _rows(out / "results.csv")
         assert [r["agent"] for r in rows] == ["DQN", "EIDP-G crash single"]
@@ -151,19 +141,7 @@ def test_ray_executor_on_a_local_cluster(tmp_path):
         )
         assert local.returncode == 0, local.stderr
         assert rows == _rows(tmp_path / "local" / "results.csv")  # same results, same layout
-        again = _sweep(
-            "--preset",
-            str(TINY),
-            "--out",
-            str(out),
-            "--executor",
-            "ray",
-            "--address",
-            address,
-            "--no-report",
-            "--episodes",
-            "200",
-        )
+        again = _sweep(*on_ray)
         assert again.returncode == 0 and _rows(out / "results.csv") == rows  # finished runs are skipped
     finally:
         ray.shutdown()
