@@ -11,6 +11,7 @@ import optax
 from flax import struct
 
 from agents import replay as rb
+from agents import sampling
 from agents.networks import MLP, input_scale
 from dsmc.policies import GreedyPolicy
 from racetrack_jax import CRASHED, GOAL_REACHED, N_ACTIONS, RUNNING, STEP_CAP, EnvParams, Racetrack
@@ -39,7 +40,7 @@ class DQNConfig:
     per_alpha: float = 1.0
     per_eps: float = 1e-6
     beta_start: float = 0.4
-    scale_inputs: bool = True
+    scale_inputs: bool = False  # the thesis's raw features; scaling measured no better
 
     def __post_init__(self):
         if self.replay not in REPLAY_MODES:
@@ -87,6 +88,7 @@ class DQN:
         self.env, self.env_params, self.config = env, env_params, config
         self.total_episodes = total_episodes
         self.update_every = config.update_every
+        self.act_uniforms = 2
         self.network = MLP(
             out=N_ACTIONS, hidden=config.hidden, scale=input_scale(env) if config.scale_inputs else None
         )
@@ -99,7 +101,7 @@ class DQN:
         cfg = self.config
         return DQNState(
             params=params,
-            target_params=params,
+            target_params=jax.tree.map(jnp.copy, params),  # own buffers: the carry is donated
             opt_state=self.optimizer.init(params),
             replay=rb.replay_init(cfg.capacity, self.state_dtype, prioritized=cfg.replay != "uniform"),
             epsilon=jnp.float32(cfg.eps_start),
@@ -119,12 +121,12 @@ class DQN:
     def policy(self, state: DQNState) -> GreedyPolicy:
         return GreedyPolicy(apply_fn=self.network.apply, params=state.params)
 
-    def act(self, state: DQNState, obs: jax.Array, key: jax.Array) -> tuple[jax.Array, dict]:
-        """Epsilon-greedy action for one observation, and {"value": V(s)}."""
+    def act(self, state: DQNState, obs: jax.Array, u: jax.Array) -> tuple[jax.Array, dict]:
+        """Epsilon-greedy action for one observation from two uniforms (the epsilon test,
+        the random action), and {"value": V(s)}."""
         q = self.q_values(state.params, obs)
-        explore_key, action_key = jax.random.split(key)
-        random_action = jax.random.randint(action_key, (), 0, N_ACTIONS)
-        explore = jax.random.uniform(explore_key) < state.epsilon
+        explore = u[0] < state.epsilon
+        random_action = sampling.integer(u[1], N_ACTIONS)
         return jnp.where(explore, random_action, jnp.argmax(q)).astype(jnp.int32), {"value": q.max()}
 
     def _targets(self, bootstrap_params, item: rb.Transition):
@@ -137,23 +139,25 @@ class DQN:
         target = reward + self.config.gamma * jnp.where(is_terminal(item.outcome), 0.0, bootstrap)
         return obs, target
 
-    def new_priority(self, state: DQNState, item: rb.Transition, region_priority: jax.Array) -> jax.Array:
-        """Priority of a new transition: region_priority (EPR, set by the caller), or the
-        thesis's TD-based delta = (|Q_target(s, a) - (r + gamma max_a' Q(s', a'))| + eps_p)^alpha
-        (DQNPR, Algorithm 3 line 7), or 1 (uniform)."""
+    def new_priority(self, state: DQNState, items: rb.Transition, region_priority: jax.Array) -> jax.Array:
+        """Priorities of new transitions (leading axis k): region_priority (EPR, set by the
+        caller), or the thesis's TD-based delta = (|Q_target(s, a) - (r + gamma max_a'
+        Q(s', a'))| + eps_p)^alpha (DQNPR, Algorithm 3 line 7), or 1 (uniform)."""
         cfg = self.config
         if cfg.replay == "region":
             return region_priority
         if cfg.replay == "uniform":
-            return jnp.float32(1.0)
-        obs, target = self._targets(state.params, item)
-        q_sa = self.q_values(state.target_params, obs)[item.action]
+            return jnp.ones_like(region_priority)
+        obs, target = self._targets(state.params, items)
+        q = self.q_values(state.target_params, obs)
+        q_sa = jnp.take_along_axis(q, items.action[:, None].astype(jnp.int32), -1)[:, 0]
         return (jnp.abs(q_sa - target) + cfg.per_eps) ** cfg.per_alpha
 
-    def store(self, state: DQNState, item: rb.Transition, info, region_priority, slot, active) -> DQNState:
-        """Append the transition (``info`` and ``slot`` are for on-policy learners)."""
-        priority = self.new_priority(state, item, region_priority)
-        return state.replace(replay=rb.replay_add(state.replay, item, priority, active))
+    def store(self, state: DQNState, items: rb.Transition, info, region_priority, active) -> DQNState:
+        """Append the K transitions of a chunk that are ``active`` (``info`` is for
+        on-policy learners); the parameters are those that chose the actions."""
+        priority = self.new_priority(state, items, region_priority)
+        return state.replace(replay=rb.replay_add(state.replay, items, priority, active))
 
     def update(self, state: DQNState, key: jax.Array, active: jax.Array) -> DQNState:
         """One gradient step on a minibatch (Algorithm 2 lines 9-12, Algorithm 3 lines

@@ -1,5 +1,5 @@
 """The thesis's networks (Appendix A.1): 15 inputs, two hidden ReLU layers of 64, then the
-head (9 Q-values, 9 actor logits, 1 critic value), with a fixed per-track input scaling."""
+head (9 Q-values, 9 actor logits, 1 critic value), with an optional fixed input scaling."""
 
 from __future__ import annotations
 
@@ -29,11 +29,13 @@ class MLP(nn.Module):
 
 
 def input_scale(env: Racetrack) -> tuple[float, ...]:
-    """Fixed observation scaling for a track: positions and goal offsets by the map's size,
-    velocities by the speed bound, wall distances by the longest side, so that every
-    input lies in [-1, 1]. Raw inputs reach 60+ on the thesis maps, which slows Adam's
-    early progress; the scale is a constant, so the learned policy is the same function
-    of the unscaled state."""
+    """Fixed observation scaling for a track (``scale_inputs``: off for DQN, on for PPO): positions
+    and goal offsets by the map's size, velocities by the speed bound, wall distances by the
+    longest side, so that every input lies in [-1, 1]; a constant, so the network is the
+    same function class of the state. ``python -m experiments.bench scaling`` measures its
+    effect: on barto-small (4 seeds, 3,000 episodes) the best exact start GRP had median
+    0.87 scaled vs 0.92 unscaled, so DQN keeps the thesis's raw features; PPO learned
+    clearly worse without it (``agents.ppo.PPOConfig``)."""
     height, width = env.track.shape
     side, speed = float(max(height, width)), float(env.max_speed + 1)
     return tuple(

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from agents import sampling
 from agents.dqn import is_terminal, outcome_reward
 from agents.networks import MLP, input_scale
 from agents.replay import Transition
@@ -32,6 +33,8 @@ class PPOConfig:
     gamma: float = 0.99
     entropy: float = 1e-3
     hidden: tuple[int, ...] = (64, 64)
+    # PPO needs it: in the learning test's setting (4 seeds) the late returns were
+    # 4 / -6 / 15 / 27 scaled vs 0 / -3 / -19 / -18 with raw features
     scale_inputs: bool = True
 
     def __post_init__(self):
@@ -73,6 +76,7 @@ class PPO:
         self.env, self.env_params, self.config = env, env_params, config
         self.total_episodes = total_episodes
         self.update_every = config.update_every
+        self.act_uniforms = 1
         scale = input_scale(env) if config.scale_inputs else None
         self.actor = MLP(out=N_ACTIONS, hidden=config.hidden, scale=scale)
         self.critic = MLP(out=1, hidden=config.hidden, scale=scale)
@@ -112,23 +116,18 @@ class PPO:
         """The deterministic (argmax) policy that DSMC evaluates."""
         return GreedyPolicy(apply_fn=self.actor.apply, params=state.actor_params)
 
-    def act(self, state: PPOState, obs: jax.Array, key: jax.Array) -> tuple[jax.Array, dict]:
-        """a ~ pi(. | s), with {"value": V(s), "logp": log pi(a | s)}."""
+    def act(self, state: PPOState, obs: jax.Array, u: jax.Array) -> tuple[jax.Array, dict]:
+        """a ~ pi(. | s) from one uniform, with {"value": V(s), "logp": log pi(a | s)}."""
         logits = self.actor.apply(state.actor_params, obs)
-        action = jax.random.categorical(key, logits).astype(jnp.int32)
-        logp = jax.nn.log_softmax(logits)[action]
+        log_pi = jax.nn.log_softmax(logits)
+        action = sampling.categorical(jnp.exp(log_pi), u[0])
+        logp = log_pi[action]
         return action, {"value": self.value(state, obs), "logp": logp}
 
-    def store(self, state: PPOState, item: Transition, info, region_priority, slot, active) -> PPOState:
-        """Put the transition in rollout slot ``slot`` (the step count modulo K)."""
-        rollout = jax.tree.map(
-            lambda column, value: column.at[slot].set(value.astype(column.dtype)), state.rollout, item
-        )
-        return state.replace(
-            rollout=rollout,
-            logp=state.logp.at[slot].set(info["logp"]),
-            valid=state.valid.at[slot].set(active),
-        )
+    def store(self, state: PPOState, items: Transition, info, region_priority, active) -> PPOState:
+        """The K transitions of a chunk are the rollout of the next update."""
+        rollout = jax.tree.map(lambda column, value: value.astype(column.dtype), state.rollout, items)
+        return state.replace(rollout=rollout, logp=info["logp"], valid=active)
 
     def update(self, state: PPOState, key: jax.Array, active: jax.Array) -> PPOState:
         """M epochs on the rollout (Algorithm 4 lines 7-14); steps of an idle seed are masked."""

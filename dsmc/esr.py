@@ -100,8 +100,11 @@ class Run:
         self.trainer = Trainer(
             self.env, self.env_params, self.learner, self.pseudo if stage.restarts else None
         )
-        self._group = jax.jit(self._group_impl, static_argnames=("n_blocks", "stages", "select"))
-        self._point = jax.jit(self._stage_point)
+        # the carry is donated: replay buffers are updated in place, never copied per call
+        self._group = jax.jit(
+            self._group_impl, static_argnames=("n_blocks", "stages", "select"), donate_argnums=0
+        )
+        self._point = jax.jit(self._stage_point, donate_argnums=0)
 
     # --- the start table ---------------------------------------------------------------
     def initial_starts(self) -> Starts:
@@ -223,7 +226,8 @@ class Run:
 
     def call(self, carry: Carry, step: dict):
         """Run one planned call: returns the carry, block records [blocks, S, L] and the
-        stage records (per block for the L-stage, once for a selection)."""
+        stage records (per block for the L-stage, once for a selection). ``carry`` is
+        donated: use the returned one."""
         if step.get("point"):
             carry, record = self._point(carry)
             return carry, {}, record

@@ -149,6 +149,7 @@ class PseudoStates:
         self.cells = jnp.asarray(space.pos[:, 0] * width + space.pos[:, 1], jnp.int32)
         self.features = jnp.asarray(jnp.concatenate([space.pos, space.vel], -1), jnp.float32)
         self.rnd = RND(env) if config.strategy == "novelty" else None
+        self.uniforms = 1 if config.strategy == "random" else 0  # the random strategy's coin
 
     def init(self, key: jax.Array, n_orig: int) -> StageState:
         k_rnd, key = jax.random.split(key)
@@ -171,17 +172,15 @@ class PseudoStates:
         )
 
     # --- selectCandidate (called on every transition) ---------------------------------
-    def observe(self, hs: StageState, learner, lstate, item, info, region, active) -> StageState:
+    def observe(self, hs: StageState, learner, lstate, item, info, region, active, u) -> StageState:
         strategy = self.config.strategy
         if strategy is None:
             return hs
         state = self.space.index(item.pos, item.vel)
         fresh = active & (state >= 0) & ~self.original[jnp.maximum(state, 0)]
         state = jnp.maximum(state, 0)
-        key, sub = jax.random.split(hs.key)
-        hs = hs.replace(key=key)
         if strategy == "random":
-            keep = fresh & (jax.random.uniform(sub) < 0.5)
+            keep = fresh & (u[0] < 0.5)
             return hs.replace(count=hs.count.at[state].add(keep.astype(jnp.int32)))
         if strategy == "crash":
             n = self.config.crash_n

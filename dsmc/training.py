@@ -8,6 +8,9 @@ until the others finish. The loop is written at the batch level: per-seed work i
 ``lax.scan``) followed by the gradient update: the every-K-steps cadence is the loop's
 structure, common to all seeds, so the update is never a select computed on every step
 (nor a cond). The step counter is one scalar. Evaluation stages run between blocks.
+Per chunk of K steps, one PRNG call draws every uniform the steps need, and the K
+transitions reach the learner (and the episode records their arrays) in one write: on CPU
+the cost of a step is mostly its number of kernels (``python -m experiments.bench train``).
 
 Episodes start in a region drawn from the per-seed ``Starts`` table (a categorical over
 regions, each a fixed state): the plain baselines use the track's start cells (or every
@@ -25,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from agents import sampling
 from agents.replay import Transition
 from racetrack_jax import EnvParams, EnvState, Racetrack
 
@@ -32,22 +36,27 @@ GAMMA = 0.99
 
 
 class Learner(Protocol):
-    """What the loop needs of a learner (``agents.dqn.DQN``, ``agents.ppo.PPO``)."""
+    """What the loop needs of a learner (``agents.dqn.DQN``, ``agents.ppo.PPO``).
+    ``act`` gets ``act_uniforms`` uniforms in [0, 1) instead of a key (``agents.sampling``)."""
 
     update_every: int
+    act_uniforms: int
 
     def init(self, key: jax.Array) -> Any: ...
-    def act(self, state: Any, obs: jax.Array, key: jax.Array) -> tuple[jax.Array, dict]: ...
-    def store(self, state, item: Transition, info: dict, priority, slot, active) -> Any: ...
+    def act(self, state: Any, obs: jax.Array, u: jax.Array) -> tuple[jax.Array, dict]: ...
+    def store(self, state, items: Transition, info: dict, priority, active) -> Any: ...
     def update(self, state: Any, key: jax.Array, active: jax.Array) -> Any: ...
     def end_episode(self, state: Any, finished: jax.Array) -> Any: ...
 
 
 class Hook(Protocol):
-    """Sees every transition of every seed (``dsmc.pseudo`` candidate collection)."""
+    """Sees every transition of every seed (``dsmc.pseudo`` candidate collection), with
+    ``uniforms`` uniforms in [0, 1) of its own per step."""
+
+    uniforms: int
 
     def observe(
-        self, hook_state, learner, learner_state, item: Transition, info: dict, start_region, active
+        self, hook_state, learner, learner_state, item: Transition, info: dict, start_region, active, u
     ): ...
 
 
@@ -89,10 +98,15 @@ class Carry:
     episodes: jax.Array  # int32 scalar: episodes each seed has finished
 
 
-def _start(env, starts: Starts, key):
-    region = jax.random.categorical(key, jnp.log(starts.prob))
+def _start(env, starts: Starts, cdf: jax.Array, u: jax.Array):
+    """A fresh episode in a region drawn from ``cdf`` (the cumulated ``starts.prob``)."""
+    region = sampling.from_cdf(cdf, u)
     _, state = env.reset_to(starts.pos[region], starts.vel[region])
-    return region.astype(jnp.int32), state
+    return region, state
+
+
+def _fresh_start(env, starts: Starts, key: jax.Array):
+    return _start(env, starts, jnp.cumsum(starts.prob), jax.random.uniform(key))
 
 
 def shard_seeds(tree, n_seeds: int):
@@ -126,7 +140,7 @@ class Trainer:
         learner = jax.vmap(self.learner.init)(init_keys)
         hook = None if hook_init is None else jax.vmap(hook_init)(init_keys)
         starts = jax.tree.map(lambda x: jnp.broadcast_to(x, (n_seeds, *x.shape)), starts)
-        region, env_state = jax.vmap(lambda s, k: _start(self.env, s, k))(starts, run_keys)
+        region, env_state = jax.vmap(lambda s, k: _fresh_start(self.env, s, k))(starts, run_keys)
         carry = Carry(
             learner=learner,
             hook=hook,
@@ -143,14 +157,18 @@ class Trainer:
         """Every seed finishes ``n`` more episodes. Returns per-seed records [S, n]:
         discounted_return (gamma 0.99), length, outcome, region."""
         env, params, learner, hook = self.env, self.env_params, self.learner, self.hook
-        n_seeds = carry.region.shape[0]
+        n_seeds, K = carry.region.shape[0], learner.update_every
+        n_act = learner.act_uniforms
+        n_hook = 0 if hook is None else hook.uniforms
+        noise_at, start_at = n_act, n_act + 1  # columns of the per-step uniforms
 
-        def seed_step(lstate, hstate, starts, env_state, region, ret, discount, count, key, records, slot):
+        def seed_step(lstate, hstate, starts, cdf, env_state, region, ret, discount, count, u):
+            """One environment step of one seed; what is stored or recorded is returned
+            and written once per chunk of K steps (``seed_chunk_end``)."""
             active = count < n
-            key, k_act, k_noise, k_start, k_update = jax.random.split(key, 5)
             obs = env.get_obs(env_state)
-            action, info = learner.act(lstate, obs, k_act)
-            noisy = env.sample_noise(k_noise, params)
+            action, info = learner.act(lstate, obs, u[:n_act])
+            noisy = env.noise_event(u[noise_at], params)
             _, next_state, reward, done, _ = env.step_with_noise(env_state, action, noisy, params)
             item = Transition(
                 pos=env_state.pos,
@@ -161,21 +179,20 @@ class Trainer:
                 outcome=next_state.outcome,
                 region=region,
             )
-            lstate = learner.store(lstate, item, info, starts.priority[region], slot, active)
             if hook is not None:
-                hstate = hook.observe(hstate, learner, lstate, item, info, region, active)
+                hstate = hook.observe(hstate, learner, lstate, item, info, region, active, u[start_at + 1 :])
             ret = ret + discount * reward
             finished = active & done
-            at = jnp.minimum(count, n - 1)
-            records = {
-                name: column.at[at].set(jnp.where(finished, value, column[at]))
-                for (name, column), value in zip(
-                    records.items(), (ret, next_state.t, next_state.outcome, region), strict=True
-                )
+            record = {
+                "at": jnp.where(finished, count, n),  # n: nothing to record (dropped)
+                "discounted_return": ret,
+                "length": next_state.t,
+                "outcome": next_state.outcome,
+                "region": region,
             }
-            lstate = learner.end_episode(lstate, finished)
+            lstate = learner.end_episode(lstate, finished)  # epsilon decays before the next step
             count = count + finished
-            new_region, fresh = _start(env, starts, k_start)
+            new_region, fresh = _start(env, starts, cdf, u[start_at])
             restart = finished & (count < n)
             keep = lambda new, old: jax.tree.map(
                 lambda a, b: jnp.where(active, a, b), new, old
@@ -186,35 +203,52 @@ class Trainer:
             region = jnp.where(restart, new_region, region)
             ret = jnp.where(restart, 0.0, ret)
             discount = jnp.where(restart, 1.0, discount * GAMMA)
-            return lstate, hstate, env_state, region, ret, discount, count, key, records, k_update, active
+            stored = (item, info, starts.priority[item.region], active)
+            return (lstate, hstate, env_state, region, ret, discount, count), (stored, record)
+
+        def seed_chunk_end(lstate, records, stored, record):
+            """The chunk's K transitions into the learner, its finished episodes into the
+            records: one scatter each instead of one per step."""
+            lstate = learner.store(lstate, *stored)
+            at = record.pop("at")
+            records = {k: records[k].at[at].set(v, mode="drop") for k, v in record.items()}
+            return lstate, records
 
         def cond(loop):
             return jnp.any(loop["count"] < n)
 
-        def env_step(loop, slot):
+        def env_step(loop, u):
             c = loop["carry"]
-            out = jax.vmap(seed_step, in_axes=(0,) * 10 + (None,))(
-                c.learner, c.hook, c.starts, c.env_state, c.region, loop["ret"], loop["discount"],
-                loop["count"], c.key, loop["records"], slot,
-            )  # fmt: skip
-            lstate, hstate, env_state, region, ret, discount, count, key, records, k_update, active = out
-            c = c.replace(
-                learner=lstate, hook=hstate, env_state=env_state, region=region, key=key, step=c.step + 1
+            state = (c.learner, c.hook, c.env_state, c.region, loop["ret"], loop["discount"], loop["count"])
+            state, out = jax.vmap(lambda s, starts, cdf, u: seed_step(*s[:2], starts, cdf, *s[2:], u))(
+                state, c.starts, loop["cdf"], u
             )
-            loop = {"carry": c, "ret": ret, "discount": discount, "count": count, "records": records}
-            return loop, (k_update, active)
+            lstate, hstate, env_state, region, ret, discount, count = state
+            c = c.replace(learner=lstate, hook=hstate, env_state=env_state, region=region, step=c.step + 1)
+            return {**loop, "carry": c, "ret": ret, "discount": discount, "count": count}, out
 
         def body(loop):
             # K environment steps, then the gradient update of every seed still active:
-            # the update cadence is part of the loop's structure, so no cond is needed
-            loop, (k_update, active) = jax.lax.scan(env_step, loop, jnp.arange(learner.update_every))
+            # the update cadence is part of the loop's structure, so no cond is needed.
+            # One PRNG call draws the uniforms of all K steps of a seed (agents.sampling).
             c = loop["carry"]
-            lstate = jax.vmap(learner.update)(c.learner, k_update[-1], active[-1])
-            return {**loop, "carry": c.replace(learner=lstate)}
+            keys = jax.vmap(lambda k: jax.random.split(k, 3))(c.key)
+            u = jax.vmap(lambda k: jax.random.uniform(k, (K, n_act + 2 + n_hook)))(keys[:, 1])
+            loop = {**loop, "carry": c.replace(key=keys[:, 0])}
+            loop, (stored, record) = jax.lax.scan(
+                env_step, loop, u.swapaxes(0, 1), unroll=True
+            )  # unrolled: measured ~10% faster per gradient step on CPU
+            # scan outputs are [K, S, ...]: per seed [K, ...]
+            stored, record = jax.tree.map(lambda x: x.swapaxes(0, 1), (stored, record))
+            c = loop["carry"]
+            lstate, records = jax.vmap(seed_chunk_end)(c.learner, loop["records"], stored, record)
+            lstate = jax.vmap(learner.update)(lstate, keys[:, 2], stored[-1][:, -1])
+            return {**loop, "carry": c.replace(learner=lstate), "records": records}
 
         zeros = lambda dtype: jnp.zeros((n_seeds, n), dtype)
         loop = {
             "carry": carry,
+            "cdf": jnp.cumsum(carry.starts.prob, -1),  # the start regions change between blocks only
             "ret": jnp.zeros(n_seeds),
             "discount": jnp.ones(n_seeds),
             "count": jnp.zeros(n_seeds, jnp.int32),
@@ -229,7 +263,7 @@ class Trainer:
         carry = loop["carry"]
         # every seed's last episode of the block has ended: start the next block afresh
         keys = jax.vmap(jax.random.split)(carry.key)
-        region, env_state = jax.vmap(lambda s, k: _start(env, s, k))(carry.starts, keys[:, 1])
+        region, env_state = jax.vmap(lambda s, k: _fresh_start(env, s, k))(carry.starts, keys[:, 1])
         carry = carry.replace(env_state=env_state, region=region, key=keys[:, 0], episodes=carry.episodes + n)
         return carry, loop["records"]
 
@@ -239,8 +273,10 @@ def run_blocks(
 ) -> tuple[Carry, dict]:
     """Host loop: ``blocks`` jitted blocks of ``block_episodes`` episodes; ``on_block(b,
     carry, records)`` runs between blocks (progress, snapshots, checkpoints, stages).
-    Returns the carry and the records stacked over blocks: [S, blocks * block_episodes]."""
-    block = jax.jit(trainer.block, static_argnums=1)
+    Returns the carry and the records stacked over blocks: [S, blocks * block_episodes].
+    The carry is donated to each block (the replay buffers are updated in place, not
+    copied per call): use only the carry returned, not one passed in."""
+    block = jax.jit(trainer.block, static_argnums=1, donate_argnums=0)
     collected = []
     for b in range(blocks):
         carry, records = block(carry, block_episodes)

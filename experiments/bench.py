@@ -1,6 +1,6 @@
 """Speed measurements against racetrackgym or the bare cost of the work, in one run.
 
-``python -m experiments.bench env|dsmc|train|esr [--out DIR]`` prints the figures and their
+``python -m experiments.bench env|dsmc|train|replay|esr [--out DIR]`` prints the figures and their
 ratios and writes them as JSON (``DIR/bench-NAME.json``). Times are medians of repeats:
 the machines are shared and noisy. Not a test: nothing here asserts a speed.
 """
@@ -19,6 +19,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
 from racetrack_jax import EnvParams, Racetrack, load_track
 
@@ -173,9 +174,27 @@ def bench_dsmc(args) -> dict:
     }
 
 
+def interleaved(fns: dict[str, Callable[[], float]], repeats: int) -> dict[str, list[float]]:
+    """Each ``fn()`` returns the seconds of its work; the fns run in turn, ``repeats``
+    rounds, so that the ratios of one round share the machine's load of that moment."""
+    times = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            times[name].append(fn())
+    return times
+
+
+def median_ratio(times: dict[str, list[float]], top: str, bottom: str) -> float:
+    """The median over rounds of top / bottom (per-round ratios, see ``interleaved``)."""
+    return statistics.median(t / b for t, b in zip(times[top], times[bottom], strict=True))
+
+
 def bench_train(args) -> dict:
-    """(a) bare DQN gradient step, (b) full loop per gradient step, (c) the same with 5
-    seeds vmapped, per seed, (d) PPO environment steps per second."""
+    """Seconds per DQN gradient step: (a) the bare step, (a5) the bare step with 5 seeds
+    vmapped, per seed (the floor for (c)), (at) the bare step plus the target network's
+    forward pass and soft update (Algorithm 2 lines 11-14 without any data handling),
+    (b) the full loop, (c) the loop with 5 seeds vmapped, per seed; (d) PPO environment
+    steps per second. Interleaved rounds."""
     from agents import replay as rb
     from agents.dqn import DQN, DQNConfig
     from agents.ppo import PPO, PPOConfig
@@ -185,57 +204,78 @@ def bench_train(args) -> dict:
     params = EnvParams(noise_prob=args.noise)
     config = DQNConfig(capacity=1 << 20)
     learner = DQN(env, params, config, total_episodes=100_000)
+    batch, n_seeds = config.batch_size, 5
 
     # (a) forward and backward of the Q-network on a 512 batch plus the Adam step
-    state = learner.init(jax.random.key(0))
-    batch = config.batch_size
     obs = jax.random.normal(jax.random.key(1), (batch, 15))
+    next_obs = jax.random.normal(jax.random.key(5), (batch, 15))
     action = jax.random.randint(jax.random.key(2), (batch,), 0, 9)
-    target = jax.random.normal(jax.random.key(3), (batch,))
+    reward = jax.random.normal(jax.random.key(3), (batch,))
 
-    @jax.jit
-    def bare_steps(params, opt_state):
-        def one(carry, _):
-            params, opt_state = carry
+    def bare_step(params, target_params, opt_state, with_target=False):
+        target = reward
+        if with_target:
+            target = reward + config.gamma * learner.q_values(target_params, next_obs).max(-1)
 
-            def loss(p):
-                q = jnp.take_along_axis(learner.q_values(p, obs), action[:, None], -1)[:, 0]
-                return jnp.mean((target - q) ** 2)
+        def loss(p):
+            q = jnp.take_along_axis(learner.q_values(p, obs), action[:, None], -1)[:, 0]
+            return jnp.mean((target - q) ** 2)
 
-            grads = jax.grad(loss)(params)
-            updates, opt_state = learner.optimizer.update(grads, opt_state, params)
-            return (jax.tree.map(jnp.add, params, updates), opt_state), None
+        updates, opt_state = learner.optimizer.update(jax.grad(loss)(params), opt_state, params)
+        params = jax.tree.map(jnp.add, params, updates)
+        if with_target:
+            target_params = optax.incremental_update(params, target_params, config.tau)
+        return params, target_params, opt_state
 
-        return jax.lax.scan(one, (params, opt_state), None, length=args.updates)[0]
-
-    jax.block_until_ready(bare_steps(state.params, state.opt_state))
-    bare, _ = median_time(
-        lambda: jax.block_until_ready(bare_steps(state.params, state.opt_state)), args.repeats
-    )
-    bare_per_update = bare / args.updates
-
-    # (b), (c): the whole loop, warmed up so the buffer holds batches, per gradient step
-    def loop_cost(n_seeds, learner):
-        trainer = Trainer(env, params, learner)
-        carry = trainer.init(jax.random.key(4), n_seeds, default_starts(env, params))
-        block = jax.jit(trainer.block, static_argnums=1)
-        carry, _ = jax.block_until_ready(block(carry, args.block_episodes))  # compile, fill
-        holder = {"carry": carry}
+    def bare_cost(seeds, with_target=False):
+        step = lambda *c: bare_step(*c, with_target=with_target)
+        step = step if seeds is None else jax.vmap(step)
+        run = jax.jit(
+            lambda po: jax.lax.scan(lambda c, _: (step(*c), None), po, None, length=args.updates)[0]
+        )
+        states = [learner.init(jax.random.key(i)) for i in range(seeds or 1)]
+        po = [(st.params, st.target_params, st.opt_state) for st in states]
+        po = po[0] if seeds is None else jax.tree.map(lambda *x: jnp.stack(x), *po)
+        jax.block_until_ready(run(po))
 
         def once():
-            before = int(holder["carry"].step)
+            start = time.perf_counter()
+            jax.block_until_ready(run(po))
+            return (time.perf_counter() - start) / args.updates / (seeds or 1)
+
+        return once
+
+    # (b), (c), (d): the whole loop, warmed up so the buffer holds batches; the carry is
+    # donated, as in real runs. Seconds per gradient step (per seed), environment steps.
+    def loop_cost(seeds, learner, per="update"):
+        trainer = Trainer(env, params, learner)
+        block = jax.jit(trainer.block, static_argnums=1, donate_argnums=0)
+        holder = {"carry": trainer.init(jax.random.key(4), seeds, default_starts(env, params))}
+        holder["carry"], _ = jax.block_until_ready(block(holder["carry"], args.block_episodes))
+
+        def once():
+            before, start = int(holder["carry"].step), time.perf_counter()
             holder["carry"], _ = jax.block_until_ready(block(holder["carry"], args.block_episodes))
-            holder["steps"] = int(holder["carry"].step) - before
+            seconds, steps = time.perf_counter() - start, int(holder["carry"].step) - before
+            if per == "step":
+                return seconds / steps
+            return seconds / (steps / learner.update_every) / seeds
 
-        seconds, _ = median_time(once, args.repeats)
-        return seconds, holder["steps"]
+        return once
 
-    one_seconds, one_steps = loop_cost(1, learner)
-    five_seconds, five_steps = loop_cost(5, learner)
-    loop_per_update = one_seconds / (one_steps / config.update_every)
-    five_per_update_per_seed = five_seconds / (five_steps / config.update_every) / 5
     ppo = PPO(env, params, PPOConfig(), total_episodes=100_000)
-    ppo_seconds, ppo_steps = loop_cost(1, ppo)
+    times = interleaved(
+        {
+            "a": bare_cost(None),
+            "a5": bare_cost(n_seeds),
+            "at": bare_cost(None, with_target=True),
+            "b": loop_cost(1, learner),
+            "c": loop_cost(n_seeds, learner),
+            "ppo_step": loop_cost(1, ppo, per="step"),
+        },
+        args.repeats,
+    )
+    med = {name: statistics.median(t) for name, t in times.items()}
     return {
         "map": args.map,
         "noise_prob": args.noise,
@@ -243,13 +283,143 @@ def bench_train(args) -> dict:
             x.dtype.itemsize * int(np.prod(x.shape[1:]))
             for x in jax.tree.leaves(rb.replay_init(1, learner.state_dtype).data)
         ),
-        "bare_gradient_step_seconds": bare_per_update,
-        "loop_seconds_per_gradient_step_1_seed": loop_per_update,
-        "loop_seconds_per_gradient_step_per_seed_5_seeds": five_per_update_per_seed,
-        "ratio_loop_to_bare": loop_per_update / bare_per_update,
-        "ratio_5_seeds_per_seed_to_1_seed": five_per_update_per_seed / loop_per_update,
-        "ppo_env_steps_per_second_1_seed": ppo_steps / ppo_seconds,
+        "a_bare_gradient_step_seconds": med["a"],
+        "a5_bare_gradient_step_per_seed_5_seeds": med["a5"],
+        "at_gradient_step_with_target_network_seconds": med["at"],
+        "b_loop_seconds_per_gradient_step": med["b"],
+        "c_loop_seconds_per_gradient_step_per_seed_5_seeds": med["c"],
+        "ratio_b_to_a": median_ratio(times, "b", "a"),
+        "ratio_c_to_b": median_ratio(times, "c", "b"),
+        "ratio_a5_to_a": median_ratio(times, "a5", "a"),
+        "ratio_c_to_a5": median_ratio(times, "c", "a5"),
+        "ratio_at_to_a": median_ratio(times, "at", "a"),
+        "ratio_b_to_at": median_ratio(times, "b", "at"),
+        "d_ppo_env_steps_per_second": 1 / med["ppo_step"],
+        "times": times,
     }
+
+
+def bench_replay(args) -> dict:
+    """The replay work of one DQNPR gradient step (K = 4 new transitions with their
+    priorities, a 512 proportional sample, 512 priority updates), 5 seeds vmapped: our sum
+    tree vs flashbax's prioritised flat buffer, which also gets a correctness check (a new
+    item must get the running maximum priority)."""
+    from agents import replay as rb
+
+    capacity, batch, k, n_seeds, cycles = 1 << args.log_capacity, 512, 4, 5, 200
+    zeros2 = jnp.zeros((k, 2), jnp.int8)
+    chunk = rb.Transition(
+        pos=zeros2, vel=zeros2, action=jnp.zeros(k, jnp.int8), next_pos=zeros2, next_vel=zeros2,
+        outcome=jnp.zeros(k, jnp.int8), region=jnp.zeros(k, jnp.int32),
+    )  # fmt: skip
+
+    def ours_cycle(replay, key):
+        k_prio, k_sample, k_new = jax.random.split(key, 3)
+        replay = rb.replay_add(replay, chunk, jax.random.uniform(k_prio, (k,)), jnp.ones(k, bool))
+        index, _ = rb.sample_proportional(replay, k_sample, batch)
+        return rb.set_priorities(replay, index, jax.random.uniform(k_new, (batch,)))
+
+    def timed(cycle, state):
+        run = jax.jit(
+            lambda st, key: jax.lax.fori_loop(
+                0, cycles, lambda i, st: jax.vmap(cycle)(st, jax.random.split(jax.random.fold_in(key, i), n_seeds)), st
+            )
+        )  # fmt: skip
+        holder = {"state": jax.block_until_ready(run(state, jax.random.key(0)))}
+
+        def once():
+            start = time.perf_counter()
+            holder["state"] = jax.block_until_ready(run(holder["state"], jax.random.key(1)))
+            return (time.perf_counter() - start) / cycles
+
+        return once
+
+    seeds = lambda init: jax.vmap(lambda _: init())(jnp.arange(n_seeds))
+    fns = {"ours": timed(ours_cycle, seeds(lambda: rb.replay_init(capacity, prioritized=True)))}
+    result = {"capacity": capacity, "seeds": n_seeds, "new_per_cycle": k, "batch": batch}
+    try:
+        import flashbax
+    except ImportError:
+        result["flashbax"] = "not installed (pip install flashbax to compare)"
+    else:
+        item = {name: x[0] for name, x in vars(chunk).items()}
+        buffer = flashbax.make_prioritised_flat_buffer(
+            max_length=capacity, min_length=1, sample_batch_size=batch, add_sequences=False,
+            add_batch_size=None, priority_exponent=1.0,
+        )  # fmt: skip
+        # correctness: after priorities 5 and 2 are set, a new item gets the maximum, 5 (a
+        # flat buffer's item i pairs adds i and i + 1: the fifth add completes item 3)
+        state = buffer.init(item)
+        for i in range(4):
+            state = buffer.add(state, jax.tree.map(lambda x, i=i: x + i, item))
+        state = buffer.set_priorities(state, jnp.array([0, 1]), jnp.array([5.0, 2.0]))
+        state = buffer.add(state, item)
+        leaves = np.asarray(state.sum_tree_state.nodes)[-capacity:]
+        result["flashbax_new_item_gets_max_priority"] = bool(leaves[3] == 5.0)
+
+        def flashbax_cycle(state, key, thesis_priorities):
+            k_prio, k_sample, k_new = jax.random.split(key, 3)
+            for _ in range(k):
+                state = buffer.add(state, item)
+            if thesis_priorities:  # the thesis gives each new transition its own priority:
+                # a second write of k leaves (the newest slots; the cost does not depend on which)
+                new = (state.current_index - 1 - jnp.arange(k)) % capacity
+                state = buffer.set_priorities(state, new, jax.random.uniform(k_prio, (k,)))
+            sample = buffer.sample(state, k_sample)
+            return buffer.set_priorities(state, sample.indices, jax.random.uniform(k_new, (batch,)))
+
+        init = seeds(lambda: buffer.init(item))
+        fns["flashbax"] = timed(lambda st, key: flashbax_cycle(st, key, False), init)
+        fns["flashbax_own_priorities"] = timed(lambda st, key: flashbax_cycle(st, key, True), init)
+    times = interleaved(fns, args.repeats)
+    for name in fns:
+        result[f"{name}_seconds_per_cycle"] = statistics.median(times[name])
+        if name != "ours":
+            result[f"ratio_{name}_to_ours"] = median_ratio(times, name, "ours")
+    result["times"] = times
+    return result
+
+
+def bench_scaling(args) -> dict:
+    """The effect of the fixed input scaling (``DQNConfig.scale_inputs``): DQN with and
+    without it, the same seeds, random restart and epsilon decay 0.995 (the learning
+    tests' settings); every 100 episodes the greedy policy's exact GRP from the start cells
+    (the thesis keeps the best snapshot) and the mean discounted return. Not a speed test."""
+    import dsmc
+    from agents.dqn import DQN, DQNConfig
+    from dsmc.training import Trainer, default_starts, run_blocks
+
+    env = Racetrack(load_track(args.map))
+    train_params = EnvParams(noise_prob=args.noise, random_start=True)
+    eval_params = EnvParams(noise_prob=args.noise)
+    pos, vel = dsmc.start_states(env)
+    blocks = args.episodes // 100
+    result = {"map": args.map, "noise_prob": args.noise, "episodes": blocks * 100, "seeds": args.seeds}
+    for scaled in (True, False):
+        config = DQNConfig(eps_decay=0.995, capacity=min(1 << 20, args.episodes * 100), scale_inputs=scaled)
+        learner = DQN(env, train_params, config, total_episodes=args.episodes)
+        trainer = Trainer(env, train_params, learner)
+        carry = trainer.init(jax.random.key(0), args.seeds, default_starts(env, train_params))
+        curves = np.zeros((args.seeds, blocks))
+
+        def on_block(b, carry, records, curves=curves, learner=learner):
+            for s in range(args.seeds):
+                policy = learner.policy(jax.tree.map(lambda x, s=s: x[s], carry.learner))
+                curves[s, b] = float(dsmc.exact(env, eval_params, policy).grp_at(pos, vel).mean())
+
+        start = time.perf_counter()
+        _, records = run_blocks(trainer, carry, blocks, 100, on_block)
+        name = "scaled" if scaled else "unscaled"
+        best = curves.max(1)
+        result[f"{name}_best_start_grp_per_seed"] = best.tolist()
+        result[f"{name}_median_best_start_grp"] = float(np.median(best))
+        result[f"{name}_final_start_grp_per_seed"] = curves[:, -1].tolist()
+        result[f"{name}_mean_return_last_500_episodes"] = (
+            records["discounted_return"][:, -500:].mean(1).tolist()
+        )
+        result[f"{name}_start_grp_curves"] = curves.tolist()
+        result[f"{name}_seconds"] = time.perf_counter() - start
+    return result
 
 
 def bench_esr(args) -> dict:
@@ -298,32 +468,53 @@ def bench_esr(args) -> dict:
     }
 
 
-BENCHES = {"env": bench_env, "dsmc": bench_dsmc, "train": bench_train, "esr": bench_esr}
+BENCHES = {
+    "env": bench_env,
+    "dsmc": bench_dsmc,
+    "train": bench_train,
+    "replay": bench_replay,
+    "esr": bench_esr,
+    "scaling": bench_scaling,
+}
+# per-measurement defaults of the shared options (a learning experiment wants a map that
+# DQN solves in a few thousand episodes; the speed measurements use the larger maze)
+DEFAULTS = {"map": "maze", "noise": 0.25, "episodes": 5000, "seeds": 1}
+DEFAULTS_BY_NAME = {"scaling": {"map": "barto-small", "noise": 0.1, "episodes": 3000, "seeds": 4}}
 
 
 def parse_args(argv):
     parser = argparse.ArgumentParser(prog="python -m experiments.bench", description=__doc__)
     parser.add_argument("name", choices=sorted(BENCHES), help="which measurement to run")
     parser.add_argument("--out", type=Path, default=Path("bench-results"), help="folder for the JSON results")
-    parser.add_argument("--map", default="maze", help="racetrackgym map name (default maze)")
-    parser.add_argument("--noise", type=float, default=0.25, help="noise probability (default 0.25)")
+    parser.add_argument("--map", help="racetrackgym map name (default maze; scaling: barto-small)")
+    parser.add_argument("--noise", type=float, help="noise probability (default 0.25; scaling: 0.1)")
     parser.add_argument("--batch", type=int, default=65_536, help="env: episodes stepped at once")
     parser.add_argument("--horizon", type=int, default=100, help="env: steps per jitted block")
-    parser.add_argument("--repeats", type=int, default=7, help="timed repeats; the median is reported")
+    parser.add_argument("--repeats", type=int, default=7, help="timed repeats (rounds); medians are reported")
     parser.add_argument(
         "--updates", type=int, default=200, help="train: gradient steps in the bare-cost scan"
     )
     parser.add_argument("--block-episodes", type=int, default=50, help="train: episodes per timed block")
     parser.add_argument(
-        "--episodes", type=int, default=5000, help="esr: episodes per run (a multiple of 100)"
+        "--log-capacity", type=int, default=20, help="replay: buffer capacity 2^N per seed, N in [10, 26]"
+    )
+    parser.add_argument(
+        "--episodes", type=int, help="esr, scaling: episodes per run, a multiple of 100 (5000; 3000)"
     )
     parser.add_argument("--w", type=int, default=1000, help="esr: W, pre-training episodes")
     parser.add_argument("--u", type=int, default=2000, help="esr: U, episodes between pseudo selections")
-    parser.add_argument("--seeds", type=int, default=1, help="esr: seeds per run")
+    parser.add_argument("--seeds", type=int, help="esr, scaling: seeds per run (1; 4)")
     parser.add_argument(
         "--seconds", type=float, default=5.0, help="time given to the reference implementation"
     )
     args = parser.parse_args(argv)
+    for name, value in {**DEFAULTS, **DEFAULTS_BY_NAME.get(args.name, {})}.items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)
+    if args.episodes % 100 and args.name in ("esr", "scaling"):
+        parser.error("--episodes must be a multiple of 100")
+    if not 10 <= args.log_capacity <= 26:
+        parser.error("--log-capacity must lie in [10, 26] (the buffer must hold a 512 batch)")
     for name in ("batch", "horizon", "repeats", "updates", "block_episodes", "episodes", "u", "seeds"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be at least 1")

@@ -139,7 +139,11 @@ class Racetrack:
 
     def sample_noise(self, key: jax.Array, params: EnvParams, shape: tuple[int, ...] = ()) -> jax.Array:
         """bool[*shape]: whether the noise replaces the action (probability ``noise_prob``)."""
-        return jax.random.uniform(key, shape) < params.noise_prob
+        return self.noise_event(jax.random.uniform(key, shape), params)
+
+    def noise_event(self, u: jax.Array, params: EnvParams) -> jax.Array:
+        """``sample_noise`` from given uniforms u in [0, 1)."""
+        return u < params.noise_prob
 
     def reset(self, key: jax.Array, params: EnvParams) -> tuple[jax.Array, EnvState]:
         """A fresh episode at rest on a uniform start cell (any free cell with random_start)."""

@@ -32,7 +32,14 @@ def _execute(run, key=0):
     out = []
     for step in run.plan():
         carry, records, extra = run.call(carry, step)
-        out.append((step, jax.tree.map(np.asarray, records), jax.tree.map(np.asarray, extra), carry))
+        out.append(
+            (
+                step,
+                jax.tree.map(np.asarray, records),
+                jax.tree.map(np.asarray, extra),
+                jax.tree.map(lambda x: x.copy(), carry),
+            )
+        )  # calls donate their carry
     return carry, out
 
 
