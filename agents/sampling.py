@@ -30,17 +30,13 @@ def below(bits: jax.Array, n: jax.Array) -> jax.Array:
     return (bits_hi * n_hi + (mid >> 16) + (mid2 >> 16)).astype(jnp.int32)
 
 
-def index_at(cdf: jax.Array, x: jax.Array) -> jax.Array:
-    """int32: the first index whose ``cdf`` (non-decreasing, float[R]) exceeds x, for x in
-    [0, cdf[-1]); never an entry of zero weight, even where rounding puts x at cdf[-1]."""
-    last = jnp.searchsorted(cdf, cdf[-1], side="left")  # the last entry of positive weight
-    index = jnp.searchsorted(cdf, x, side="right", method="scan_unrolled")
-    return jnp.minimum(index, last).astype(jnp.int32)
-
-
 def from_cdf(cdf: jax.Array, u: jax.Array) -> jax.Array:
-    """int32 index i with probability (cdf[i] - cdf[i-1]) / cdf[-1], from a uniform u."""
-    return index_at(cdf, u * cdf[-1])
+    """int32 index i with probability (cdf[i] - cdf[i-1]) / cdf[-1] (inverse CDF of the
+    non-decreasing ``cdf``, float[R]) from a uniform u; never an entry of zero weight, even
+    where rounding puts u * cdf[-1] at cdf[-1]."""
+    last = jnp.searchsorted(cdf, cdf[-1], side="left")  # the last entry of positive weight
+    index = jnp.searchsorted(cdf, u * cdf[-1], side="right", method="scan_unrolled")
+    return jnp.minimum(index, last).astype(jnp.int32)
 
 
 def categorical(weights: jax.Array, u: jax.Array) -> jax.Array:

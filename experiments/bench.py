@@ -385,30 +385,20 @@ def bench_scaling(args) -> dict:
     without it, the same seeds, random restart and epsilon decay 0.995 (the learning
     tests' settings); every 100 episodes the greedy policy's exact GRP from the start cells
     (the thesis keeps the best snapshot) and the mean discounted return. Not a speed test."""
-    import dsmc
     from agents.dqn import DQN, DQNConfig
-    from dsmc.training import Trainer, default_starts, run_blocks
+    from experiments.evaluate import start_grp_curves
 
     env = Racetrack(load_track(args.map))
     train_params = EnvParams(noise_prob=args.noise, random_start=True)
-    eval_params = EnvParams(noise_prob=args.noise)
-    pos, vel = dsmc.start_states(env)
     blocks = args.episodes // 100
     result = {"map": args.map, "noise_prob": args.noise, "episodes": blocks * 100, "seeds": args.seeds}
     for scaled in (True, False):
         config = DQNConfig(eps_decay=0.995, capacity=min(1 << 20, args.episodes * 100), scale_inputs=scaled)
         learner = DQN(env, train_params, config, total_episodes=args.episodes)
-        trainer = Trainer(env, train_params, learner)
-        carry = trainer.init(jax.random.key(0), args.seeds, default_starts(env, train_params))
-        curves = np.zeros((args.seeds, blocks))
-
-        def on_block(b, carry, records, curves=curves, learner=learner):
-            for s in range(args.seeds):
-                policy = learner.policy(jax.tree.map(lambda x, s=s: x[s], carry.learner))
-                curves[s, b] = float(dsmc.exact(env, eval_params, policy).grp_at(pos, vel).mean())
-
         start = time.perf_counter()
-        _, records = run_blocks(trainer, carry, blocks, 100, on_block)
+        curves, _, records = start_grp_curves(
+            env, train_params, learner, args.seeds, blocks * 100, jax.random.key(0)
+        )
         name = "scaled" if scaled else "unscaled"
         best = curves.max(1)
         result[f"{name}_best_start_grp_per_seed"] = best.tolist()

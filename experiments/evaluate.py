@@ -24,6 +24,33 @@ def _values(env, params, policy, pos, vel, engine, key):
     return np.asarray(result.grp), np.asarray(result.mean_return), np.asarray(result.return_var)
 
 
+def seed_policy(learner, learner_states, seed: int):
+    """The greedy policy of one seed of vmapped learner states."""
+    return learner.policy(jax.tree.map(lambda x: x[seed], learner_states))
+
+
+def start_grp_curves(env, train_params, learner, n_seeds: int, episodes: int, key, interval: int = 100):
+    """Train ``n_seeds`` seeds on the task of ``train_params`` and, after every ``interval``
+    episodes, evaluate each seed's greedy policy exactly from the start cells (the same
+    noise and step cap, start cells only). Returns curves float[S, episodes // interval],
+    the final carry and the records; the thesis keeps each seed's best: ``curves.max(1)``."""
+    from dsmc.training import Trainer, default_starts, run_blocks
+
+    eval_params = train_params.replace(random_start=False)
+    trainer = Trainer(env, train_params, learner)
+    carry = trainer.init(key, n_seeds, default_starts(env, train_params))
+    pos, vel = dsmc.start_states(env)
+    curves = np.zeros((n_seeds, episodes // interval))
+
+    def on_block(b, carry, records):
+        for s in range(n_seeds):
+            policy = seed_policy(learner, carry.learner, s)
+            curves[s, b] = float(dsmc.exact(env, eval_params, policy).grp_at(pos, vel).mean())
+
+    carry, records = run_blocks(trainer, carry, episodes // interval, interval, on_block)
+    return curves, carry, records
+
+
 def final_evaluation(run, job, folder: Path, plan: list[dict], carry, engine: str = "exact") -> dict:
     env, params, cfg = run.env, run.env_params, job.config
     template = run.learner.policy(jax.tree.map(lambda x: x[0], carry.learner))

@@ -10,6 +10,7 @@ from agents.dqn import DQN, DQNConfig
 from agents.ppo import PPO, PPOConfig
 from agents.rnd import RND
 from dsmc.training import Starts, Trainer, default_starts, run_blocks, uniform_starts
+from experiments.evaluate import seed_policy, start_grp_curves
 from racetrack_jax import EnvParams, Racetrack, load_track
 
 NOISE = 0.1
@@ -24,19 +25,8 @@ def _best_start_grp(env, learner, episodes, n_seeds=2, key=0):
     """Train with random restart (a test-sized setting), snapshot every 100 episodes, and
     return each seed's best exact GRP from the start cells (the thesis keeps the best)."""
     params = EnvParams(noise_prob=NOISE, random_start=True)
-    trainer = Trainer(env, params, learner)
-    carry = trainer.init(jax.random.key(key), n_seeds, default_starts(env, params))
-    pos, vel = dsmc.start_states(env)
-    best = np.zeros(n_seeds)
-
-    def on_block(b, carry, records):
-        for s in range(n_seeds):
-            policy = learner.policy(jax.tree.map(lambda x, s=s: x[s], carry.learner))
-            grp = dsmc.exact(env, EnvParams(noise_prob=NOISE), policy).grp_at(pos, vel).mean()
-            best[s] = max(best[s], float(grp))
-
-    carry, records = run_blocks(trainer, carry, episodes // 100, 100, on_block)
-    return best, carry, records
+    curves, carry, records = start_grp_curves(env, params, learner, n_seeds, episodes, jax.random.key(key))
+    return curves.max(1), carry, records
 
 
 def test_dqn_learns_and_seeds_differ(env):
@@ -78,11 +68,7 @@ def test_ppo_beats_the_random_policy(env):
     # the greedy policies that DSMC evaluates reach the goal far more often than random
     random_grp = float(random_policy.grp_at(free, rest).mean())
     grp = [
-        float(
-            dsmc.exact(env, eval_params, learner.policy(jax.tree.map(lambda x, s=s: x[s], carry.learner)))
-            .grp_at(free, rest)
-            .mean()
-        )
+        float(dsmc.exact(env, eval_params, seed_policy(learner, carry.learner, s)).grp_at(free, rest).mean())
         for s in range(4)
     ]
     assert random_grp < 0.05 and np.mean(grp) > 0.1, (grp, random_grp)
