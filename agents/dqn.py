@@ -12,19 +12,28 @@ from flax import struct
 
 from agents import replay as rb
 from agents import sampling
+from agents.diagnostics import LearnerMetrics, all_finite
 from agents.networks import MLP, input_scale
 from dsmc.policies import GreedyPolicy
-from racetrack_jax import CRASHED, GOAL_REACHED, N_ACTIONS, RUNNING, STEP_CAP, EnvParams, Racetrack
+from racetrack_jax import N_ACTIONS, OBS_SIZE, EnvParams, Racetrack, is_terminal, outcome_reward
 
 REPLAY_MODES = ("uniform", "td", "region")
+MAX_CAPACITY = 10**8  # the thesis's |D| (Appendix A.1)
 
 
 @dataclasses.dataclass(frozen=True)
 class DQNConfig:
     """Appendix A.1 defaults. ``replay``: ``uniform`` (DQN), ``td`` (DQNPR: TD-error
     priorities with importance weights) or ``region`` (EPR: caller-set priorities, no
-    importance weights). ``capacity``: transitions kept per seed (the thesis's buffer never
-    fills; size it episodes x max_steps or less)."""
+    importance weights). ``capacity``: transitions kept per seed; None (the default) keeps
+    every transition the run can produce (episodes x max_steps, at most the thesis's 10^8),
+    so the buffer never fills, as the thesis's does not; a smaller buffer is a FIFO ring
+    that overwrites its oldest transitions. ``per_refresh``: after each update, set the
+    sampled transitions' priorities to their new TD errors (Schaul et al.); the thesis's
+    Algorithm 3 sets a priority once, when the transition is stored (lines 7-8), so it is
+    off by default. ``cap_terminal``: treat the step-cap transition as terminal (no
+    bootstrap); by default it bootstraps, since the state holds no time and the cap is no
+    terminal state of the MDP (section 2.4)."""
 
     lr: float = 8e-4
     batch_size: int = 512
@@ -36,7 +45,9 @@ class DQNConfig:
     eps_end: float = 0.05
     hidden: tuple[int, ...] = (64, 64)
     replay: str = "uniform"
-    capacity: int = 1_000_000
+    capacity: int | None = None
+    per_refresh: bool = False
+    cap_terminal: bool = False
     per_alpha: float = 1.0
     per_eps: float = 1e-6
     beta_start: float = 0.4
@@ -45,9 +56,13 @@ class DQNConfig:
     def __post_init__(self):
         if self.replay not in REPLAY_MODES:
             raise ValueError(f"replay must be one of {REPLAY_MODES}, got {self.replay!r}")
-        for name in ("lr", "batch_size", "update_every", "capacity"):
+        for name in ("lr", "batch_size", "update_every"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.capacity is not None and not self.batch_size <= self.capacity <= MAX_CAPACITY:
+            raise ValueError(
+                f"capacity must lie in [batch_size, {MAX_CAPACITY:.0e}] (or be unset), got {self.capacity}"
+            )
         if not 0 < self.tau <= 1 or not 0 < self.gamma <= 1:
             raise ValueError("tau and gamma must lie in (0, 1]")
         if not 0 <= self.eps_end <= self.eps_start <= 1:
@@ -63,22 +78,18 @@ class DQNState:
     epsilon: jax.Array
     episodes: jax.Array  # episodes finished (beta annealing)
     considered: jax.Array  # int32[H * W]: minibatch states per map cell
-    loss_sum: jax.Array
-    updates: jax.Array
+    updates: jax.Array  # gradient steps so far
+    metrics: LearnerMetrics  # since the last reset_metrics (one jitted call of a run)
 
 
-def outcome_reward(outcome: jax.Array, params: EnvParams) -> jax.Array:
-    """The reward of a stored transition, from its outcome (the env's reward function)."""
-    return jnp.select(
-        [outcome == GOAL_REACHED, outcome == CRASHED, outcome == STEP_CAP],
-        [params.goal_reward, params.crash_reward, 0.0],
-        params.step_reward,
-    ).astype(jnp.float32)
-
-
-def is_terminal(outcome: jax.Array) -> jax.Array:
-    """Goal and crash end the MDP; a step-cap end is no terminal state for the target."""
-    return (outcome != RUNNING) & (outcome != STEP_CAP)
+def td_loss(apply_fn, params, target_params, obs, action, reward, next_obs, terminal, weight, gamma):
+    """The weighted squared TD error of Algorithm 2 line 11 / Algorithm 3 line 13 and the
+    TD errors: y = r + gamma max_a' Q_target(s', a') (y = r when terminal)."""
+    bootstrap = apply_fn(target_params, next_obs).max(-1)
+    target = reward + gamma * jnp.where(terminal, 0.0, bootstrap)
+    q_sa = jnp.take_along_axis(apply_fn(params, obs), action[:, None], -1)[:, 0]
+    td = jax.lax.stop_gradient(target) - q_sa
+    return jnp.mean(weight * td**2), (td, q_sa)
 
 
 class DQN:
@@ -94,21 +105,30 @@ class DQN:
         )
         self.optimizer = optax.adam(config.lr)
         height, width = env.track.shape
+        # positions and velocities fit int8 when the map does (velocities stay within its side)
         self.state_dtype = jnp.int8 if max(height, width) + env.max_speed + 2 < 127 else jnp.int16
+        most = total_episodes * int(env_params.max_steps)  # every transition the run can produce
+        self.capacity = max(min(config.capacity or MAX_CAPACITY, most), config.batch_size)
+
+    @property
+    def replay_bytes(self) -> float:
+        """Replay memory of one seed, in bytes."""
+        per = rb.bytes_per_transition(self.state_dtype, prioritized=self.config.replay != "uniform")
+        return self.capacity * per
 
     def init(self, key: jax.Array) -> DQNState:
-        params = self.network.init(key, jnp.zeros((1, 15)))
+        params = self.network.init(key, jnp.zeros((1, OBS_SIZE)))
         cfg = self.config
         return DQNState(
             params=params,
             target_params=jax.tree.map(jnp.copy, params),  # own buffers: the carry is donated
             opt_state=self.optimizer.init(params),
-            replay=rb.replay_init(cfg.capacity, self.state_dtype, prioritized=cfg.replay != "uniform"),
+            replay=rb.replay_init(self.capacity, self.state_dtype, prioritized=cfg.replay != "uniform"),
             epsilon=jnp.float32(cfg.eps_start),
             episodes=jnp.int32(0),
             considered=jnp.zeros(self.env.track.grid.size, jnp.int32),
-            loss_sum=jnp.float32(0),
             updates=jnp.int32(0),
+            metrics=LearnerMetrics.zero(),
         )
 
     def q_values(self, params, obs):
@@ -129,32 +149,36 @@ class DQN:
         random_action = sampling.integer(u[1], N_ACTIONS)
         return jnp.where(explore, random_action, jnp.argmax(q)).astype(jnp.int32), {"value": q.max()}
 
-    def _targets(self, bootstrap_params, item: rb.Transition):
-        """Observations of s, and r + gamma max_a' Q(s', a') under ``bootstrap_params``
-        (no bootstrap at goal or crash)."""
-        obs = self.env.observation(item.pos.astype(jnp.int32), item.vel.astype(jnp.int32))
-        next_obs = self.env.observation(item.next_pos.astype(jnp.int32), item.next_vel.astype(jnp.int32))
+    def _batch(self, item: rb.Transition):
+        """The arrays of ``td_loss`` for transitions ``item``: obs, action, reward,
+        next_obs, terminal (the environment's reward and terminal rules)."""
+        obs = self.env.observation(item.pos, item.vel)
+        next_obs = self.env.observation(item.next_pos, item.next_vel)
         reward = outcome_reward(item.outcome, self.env_params)
-        bootstrap = self.q_values(bootstrap_params, next_obs).max(-1)
-        target = reward + self.config.gamma * jnp.where(is_terminal(item.outcome), 0.0, bootstrap)
-        return obs, target
+        terminal = is_terminal(item.outcome, self.config.cap_terminal)
+        return obs, item.action.astype(jnp.int32), reward, next_obs, terminal
 
     def new_priority(self, state: DQNState, items: rb.Transition, region_priority: jax.Array) -> jax.Array:
         """Priorities of new transitions (leading axis k): region_priority (EPR, set by the
         caller), or the thesis's TD-based delta = (|Q_target(s, a) - (r + gamma max_a'
-        Q(s', a'))| + eps_p)^alpha (DQNPR, Algorithm 3 line 7), or 1 (uniform)."""
+        Q(s', a'))| + eps_p)^alpha (DQNPR, Algorithm 3 line 7), or 1 (uniform). In delta
+        the networks swap the roles they have in the loss: the target network values
+        (s, a) and the online network bootstraps, as the thesis writes it."""
         cfg = self.config
         if cfg.replay == "region":
             return region_priority
         if cfg.replay == "uniform":
             return jnp.ones_like(region_priority)
-        obs, target = self._targets(state.params, items)
-        q = self.q_values(state.target_params, obs)
-        q_sa = jnp.take_along_axis(q, items.action[:, None].astype(jnp.int32), -1)[:, 0]
-        return (jnp.abs(q_sa - target) + cfg.per_eps) ** cfg.per_alpha
+        obs, action, reward, next_obs, terminal = self._batch(items)
+        weight = jnp.ones_like(reward)
+        _, (td, _) = td_loss(
+            self.q_values, state.target_params, state.params, obs, action, reward, next_obs, terminal,
+            weight, cfg.gamma,
+        )  # fmt: skip
+        return (jnp.abs(td) + cfg.per_eps) ** cfg.per_alpha
 
     def store(self, state: DQNState, items: rb.Transition, info, region_priority, active) -> DQNState:
-        """Append the K transitions of a chunk that are ``active`` (``info`` is for
+        """Write the K transitions of a chunk that are ``active`` (``info`` is for
         on-policy learners); the parameters are those that chose the actions."""
         priority = self.new_priority(state, items, region_priority)
         return state.replace(replay=rb.replay_add(state.replay, items, priority, active))
@@ -177,35 +201,36 @@ class DQN:
                 weight = weight / weight.max()
             else:  # EPR: no importance sampling weights (thesis section 4.3.2)
                 weight = jnp.ones(cfg.batch_size)
-        item = rb.gather(replay, index)
-        obs, target = self._targets(state.target_params, item)
-        action = item.action.astype(jnp.int32)
-
-        def loss_fn(params):
-            q_sa = jnp.take_along_axis(self.q_values(params, obs), action[:, None], -1)[:, 0]
-            td = target - q_sa
-            return jnp.mean(weight * td**2), td
-
-        (loss, td), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+        item = rb.gather(replay, self.env, index)
+        batch = self._batch(item)
+        loss_fn = lambda params: td_loss(
+            self.q_values, params, state.target_params, *batch, weight, cfg.gamma
+        )
+        (loss, (td, q_sa)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
         updates, opt_state = self.optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         target_params = optax.incremental_update(params, state.target_params, cfg.tau)
         ready = active & (replay.size >= cfg.batch_size)
-        if cfg.replay == "td":
+        if cfg.replay == "td" and cfg.per_refresh:
             fresh = (jnp.abs(td) + cfg.per_eps) ** cfg.per_alpha
             replay = rb.set_priorities(replay, index, jnp.where(ready, fresh, rb.priorities(replay)[index]))
-        width = self.env.track.shape[1]
-        cells = item.pos[:, 0].astype(jnp.int32) * width + item.pos[:, 1].astype(jnp.int32)
+        cells = self.env.track.cell_index(item.pos)
         # select only the small parts: a select over the buffer would copy it every update
         keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ready, a, b), new, old)
+        m = state.metrics
+        metrics = LearnerMetrics(
+            loss_sum=m.loss_sum + jnp.where(ready, loss, 0.0),
+            steps=m.steps + ready,
+            q_abs_max=jnp.where(ready, jnp.maximum(m.q_abs_max, jnp.abs(q_sa).max()), m.q_abs_max),
+        )
         return state.replace(
             params=keep(params, state.params),
             target_params=keep(target_params, state.target_params),
             opt_state=keep(opt_state, state.opt_state),
             replay=replay,
             considered=state.considered.at[cells].add(ready.astype(jnp.int32)),
-            loss_sum=state.loss_sum + jnp.where(ready, loss, 0.0),
             updates=state.updates + ready,
+            metrics=metrics,
         )
 
     def end_episode(self, state: DQNState, finished: jax.Array) -> DQNState:
@@ -215,3 +240,16 @@ class DQN:
         return state.replace(
             epsilon=jnp.where(finished, decayed, state.epsilon), episodes=state.episodes + finished
         )
+
+    def reset_metrics(self, state: DQNState) -> DQNState:
+        return state.replace(metrics=LearnerMetrics.zero())
+
+    def diagnostics(self, state: DQNState) -> dict:
+        """Per-call metrics for the records: mean loss, max |Q|, and whether the network's
+        parameters are all finite (the run's divergence check)."""
+        m = state.metrics
+        return {
+            "loss": m.loss_sum / jnp.maximum(m.steps, 1),
+            "q_abs_max": m.q_abs_max,
+            "params_finite": all_finite(state.params),
+        }

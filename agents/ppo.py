@@ -12,11 +12,11 @@ import optax
 from flax import struct
 
 from agents import sampling
-from agents.dqn import is_terminal, outcome_reward
+from agents.diagnostics import LearnerMetrics, all_finite
 from agents.networks import MLP, input_scale
 from agents.replay import Transition
 from dsmc.policies import GreedyPolicy
-from racetrack_jax import N_ACTIONS, RUNNING, EnvParams, Racetrack
+from racetrack_jax import N_ACTIONS, OBS_SIZE, RUNNING, EnvParams, Racetrack, is_terminal, outcome_reward
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,8 +56,8 @@ class PPOState:
     valid: jax.Array  # bool[K]
     episodes: jax.Array
     considered: jax.Array  # int32[H * W]: states in updates per map cell
-    loss_sum: jax.Array
     updates: jax.Array
+    metrics: LearnerMetrics  # since the last reset_metrics; q_abs_max: max |V(s)|
 
 
 def gae(delta: jax.Array, cont: jax.Array, discount: float) -> jax.Array:
@@ -85,14 +85,14 @@ class PPO:
 
     def init(self, key: jax.Array) -> PPOState:
         k_actor, k_critic = jax.random.split(key)
-        dummy = jnp.zeros((1, 15))
+        dummy = jnp.zeros((1, OBS_SIZE))
         actor_params = self.actor.init(k_actor, dummy)
         critic_params = self.critic.init(k_critic, dummy)
         k = self.config.update_every
         pair = jnp.zeros((k, 2), jnp.int32)
         rollout = Transition(
-            pos=pair, vel=pair, action=jnp.zeros(k, jnp.int32), next_pos=pair, next_vel=pair,
-            outcome=jnp.zeros(k, jnp.int32), region=jnp.zeros(k, jnp.int32),
+            pos=pair, vel=pair, action=jnp.zeros(k, jnp.int32), noisy=jnp.zeros(k, bool), next_pos=pair,
+            next_vel=pair, outcome=jnp.zeros(k, jnp.int32), region=jnp.zeros(k, jnp.int32),
         )  # fmt: skip
         return PPOState(
             actor_params=actor_params,
@@ -104,8 +104,8 @@ class PPO:
             valid=jnp.zeros(k, bool),
             episodes=jnp.int32(0),
             considered=jnp.zeros(self.env.track.grid.size, jnp.int32),
-            loss_sum=jnp.float32(0),
             updates=jnp.int32(0),
+            metrics=LearnerMetrics.zero(),
         )
 
     def value(self, state: PPOState, obs: jax.Array) -> jax.Array:
@@ -184,11 +184,28 @@ class PPO:
             critic_opt=critic_opt,
             valid=jnp.zeros_like(state.valid),
             considered=state.considered.at[cells].add(state.valid.astype(jnp.int32)),
-            loss_sum=state.loss_sum + losses.mean(),
             updates=state.updates + 1,
+            metrics=LearnerMetrics(
+                loss_sum=state.metrics.loss_sum + losses.mean(),
+                steps=state.metrics.steps + 1,
+                q_abs_max=jnp.maximum(state.metrics.q_abs_max, jnp.abs(value).max()),
+            ),
         )
         ready = jnp.any(state.valid)
         return jax.tree.map(lambda a, b: jnp.where(ready, a, b), new, state)
 
     def end_episode(self, state: PPOState, finished: jax.Array) -> PPOState:
         return state.replace(episodes=state.episodes + finished)
+
+    def reset_metrics(self, state: PPOState) -> PPOState:
+        return state.replace(metrics=LearnerMetrics.zero())
+
+    def diagnostics(self, state: PPOState) -> dict:
+        """Per-call metrics: mean actor + critic loss, max |V|, finite parameters."""
+        m = state.metrics
+        params = (state.actor_params, state.critic_params)
+        return {
+            "loss": m.loss_sum / jnp.maximum(m.steps, 1),
+            "q_abs_max": m.q_abs_max,
+            "params_finite": all_finite(params),
+        }

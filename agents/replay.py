@@ -1,10 +1,14 @@
-"""Replay memory for one agent (vmap it over seeds): compact transitions and a sum tree.
+"""Replay memory for one agent (vmap it over seeds): a FIFO ring of compact transitions
+and, when prioritized, a sum tree over its slots.
 
-States are stored as small integers (position, velocity) and turned back into the 15
-observation features by table lookup when sampled (``Racetrack.observation``). A
-transition takes 4 x 2 state entries + action + outcome + start region (int32) bytes:
-14 bytes with int8 states (maps up to 127 cells a side), 22 with int16, plus 4 for its
-leaf in the sum tree and ~0.6 for the inner nodes when prioritized.
+A transition is stored as (pos, vel, action, outcome with the noise bit): the next state
+is a function of those (``Racetrack.next_state``) and the observations are rebuilt by
+table lookup when sampled (``Racetrack.observation``), so a transition takes 6 bytes
+with int8 states (maps up to 127 cells a side), 10 with int16, plus 4 for its leaf in the
+sum tree and ~0.6 for the inner nodes when prioritized. ``bytes_per_transition`` says it.
+
+The buffer is a ring: once full, each new transition overwrites the oldest one (and its
+leaf in the sum tree), so the buffer always holds the newest ``capacity`` transitions.
 
 The sum tree is our own (about 60 lines), with fan-out 8: a million leaves need 7 levels
 instead of 20, each level reads one block of 8 siblings, and the inner nodes take 1/7 of
@@ -26,17 +30,33 @@ import numpy as np
 from flax import struct
 
 from agents import sampling
+from racetrack_jax import Racetrack
+
+NOISE_BIT = 8  # stored outcome code: outcome | NOISE_BIT when the noise replaced the action
 
 
 @struct.dataclass
 class Transition:
+    """One environment step as the loop sees it (leading axes: steps, seeds)."""
+
     pos: jax.Array  # int[2]
     vel: jax.Array
-    action: jax.Array  # int32
+    action: jax.Array  # int32: the action the learner chose
+    noisy: jax.Array  # bool: the noise replaced it by the no-op
     next_pos: jax.Array
     next_vel: jax.Array
-    outcome: jax.Array  # env outcome after the step (0 running, 1 goal, 2 crash, 3 cap)
-    region: jax.Array  # start region of the episode (caller's label)
+    outcome: jax.Array  # env outcome after the step (racetrack_jax.RUNNING, ...)
+    region: jax.Array | None  # start region of the episode (caller's label); None when sampled
+
+
+@struct.dataclass
+class Stored:
+    """The replay's columns: what a transition needs to be rebuilt (leading capacity axis)."""
+
+    pos: jax.Array  # int8 / int16 [capacity, 2]
+    vel: jax.Array
+    action: jax.Array  # int8
+    code: jax.Array  # int8: outcome | NOISE_BIT if noisy
 
 
 FANOUT = 8  # children per node of the sum tree (8 measured fastest of 4, 8, 16, 32)
@@ -45,17 +65,24 @@ _UPPER = np.triu(np.ones((FANOUT, FANOUT), np.float32))  # x @ _UPPER: cumulativ
 
 @struct.dataclass
 class Replay:
-    data: Transition  # arrays with a leading capacity axis
-    size: jax.Array  # int32: transitions stored (the buffer never wraps)
+    data: Stored  # arrays with a leading capacity axis
+    size: jax.Array  # int32: transitions held (at most capacity)
+    cursor: jax.Array  # int32: the slot the next transition goes to (the oldest once full)
     tree: tuple[jax.Array, ...]  # sum tree levels, leaves first, root [1] last; () if uniform
 
     @property
     def capacity(self) -> int:
-        return self.data.action.shape[0]
+        return self.data.action.shape[-1]
 
     @property
     def prioritized(self) -> bool:
         return len(self.tree) > 0
+
+
+def bytes_per_transition(state_dtype=jnp.int8, prioritized: bool = False) -> float:
+    """Memory of one slot: its columns, plus its sum-tree leaf and share of inner nodes."""
+    columns = 4 * jnp.dtype(state_dtype).itemsize + 2
+    return columns + (4 * (1 + 1 / (FANOUT - 1)) if prioritized else 0)
 
 
 def _level_sizes(capacity: int) -> list[int]:
@@ -72,17 +99,11 @@ def replay_init(capacity: int, state_dtype=jnp.int8, prioritized: bool = False) 
     if capacity < 1:
         raise ValueError(f"capacity must be positive, got {capacity}")
     pair = jnp.zeros((capacity, 2), state_dtype)
-    data = Transition(
-        pos=pair,
-        vel=pair,
-        action=jnp.zeros(capacity, jnp.int8),
-        next_pos=pair,
-        next_vel=pair,
-        outcome=jnp.zeros(capacity, jnp.int8),
-        region=jnp.zeros(capacity, jnp.int32),
+    data = Stored(
+        pos=pair, vel=pair, action=jnp.zeros(capacity, jnp.int8), code=jnp.zeros(capacity, jnp.int8)
     )
     tree = tuple(jnp.zeros(n, jnp.float32) for n in _level_sizes(capacity)) if prioritized else ()
-    return Replay(data=data, size=jnp.int32(0), tree=tree)
+    return Replay(data=data, size=jnp.int32(0), cursor=jnp.int32(0), tree=tree)
 
 
 def _children(level: jax.Array, parent: jax.Array) -> jax.Array:
@@ -105,23 +126,39 @@ def _set_leaves(tree, leaves: jax.Array, values: jax.Array, valid: jax.Array = T
     return tuple(levels)
 
 
+def _inner_levels(leaves: jax.Array, capacity: int) -> tuple[jax.Array, ...]:
+    """The whole tree rebuilt from its leaves (after a checkpoint that kept only them)."""
+    levels = [leaves]
+    for n in _level_sizes(capacity)[1:]:
+        sums = levels[-1].reshape(-1, FANOUT).sum(-1)
+        levels.append(jnp.zeros(n, jnp.float32).at[: sums.shape[0]].set(sums))
+    return tuple(levels)
+
+
 def replay_add(replay: Replay, items: Transition, priorities: jax.Array, active: jax.Array) -> Replay:
-    """Append the ``active`` ones of k transitions (leading axis k) with their priorities
-    (ignored when uniform): one scatter per column for a whole chunk of environment steps.
-    A full buffer drops new transitions (size it from the run: episodes x max_steps)."""
+    """Write the ``active`` ones of k transitions (leading axis k, k <= capacity) with their
+    priorities (ignored when uniform) at the cursor, overwriting the oldest once the buffer
+    is full: one scatter per column for a whole chunk of environment steps."""
     active = jnp.asarray(active, bool)
-    slot = replay.size + jnp.cumsum(active) - 1
-    keep = active & (slot < replay.capacity)
-    index = jnp.where(keep, slot, replay.capacity)  # out of bounds: dropped
+    slot = (replay.cursor + jnp.cumsum(active) - 1) % replay.capacity
+    index = jnp.where(active, slot, replay.capacity)  # out of bounds: dropped
+    code = items.outcome.astype(jnp.int32) | jnp.where(items.noisy, NOISE_BIT, 0)
+    new = Stored(pos=items.pos, vel=items.vel, action=items.action, code=code)
     data = jax.tree.map(
         lambda column, value: column.at[index].set(value.astype(column.dtype), mode="drop"),
         replay.data,
-        items,
+        new,
     )
     tree = replay.tree
     if replay.prioritized:
-        tree = _set_leaves(tree, index, priorities, keep)
-    return replay.replace(data=data, size=replay.size + keep.sum(dtype=jnp.int32), tree=tree)
+        tree = _set_leaves(tree, index, priorities, active)
+    added = active.sum(dtype=jnp.int32)
+    return replay.replace(
+        data=data,
+        size=jnp.minimum(replay.size + added, replay.capacity),
+        cursor=(replay.cursor + added) % replay.capacity,
+        tree=tree,
+    )
 
 
 def sample_uniform(replay: Replay, key: jax.Array, batch: int) -> jax.Array:
@@ -156,5 +193,70 @@ def priorities(replay: Replay) -> jax.Array:
     return replay.tree[0][: replay.capacity]
 
 
-def gather(replay: Replay, index: jax.Array) -> Transition:
-    return jax.tree.map(lambda column: column[index], replay.data)
+def newest(replay: Replay, env: Racetrack, back: int = 0) -> Transition:
+    """The transition stored ``back`` writes before the last one."""
+    return gather(replay, env, (replay.cursor - 1 - back) % replay.capacity)
+
+
+def gather(replay: Replay, env: Racetrack, index: jax.Array) -> Transition:
+    """The transitions at ``index``, with their next states rebuilt (region: None)."""
+    item = jax.tree.map(lambda column: column[index].astype(jnp.int32), replay.data)
+    noisy = (item.code & NOISE_BIT) != 0
+    next_pos, next_vel = env.next_state(item.pos, item.vel, item.action, noisy)
+    return Transition(
+        pos=item.pos,
+        vel=item.vel,
+        action=item.action,
+        noisy=noisy,
+        next_pos=next_pos,
+        next_vel=next_vel,
+        outcome=item.code & ~NOISE_BIT,
+        region=None,
+    )
+
+
+# --- checkpoints: only the filled part of a buffer is saved ------------------------------
+def _is_replay(x) -> bool:
+    return isinstance(x, Replay)
+
+
+def pack(tree):
+    """``tree`` with every Replay cut to its filled slots (the most any seed holds) and its
+    sum tree to the leaves: what a checkpoint needs to store."""
+
+    def cut(replay: Replay):
+        axis = replay.size.ndim  # 1 under the seed axis
+        n = int(np.max(np.asarray(replay.size), initial=0))
+        take = lambda x: jax.lax.slice_in_dim(x, 0, n, axis=axis)
+        return replay.replace(
+            data=jax.tree.map(take, replay.data), tree=tuple(take(x) for x in replay.tree[:1])
+        )
+
+    return jax.tree.map(lambda x: cut(x) if _is_replay(x) else x, tree, is_leaf=_is_replay)
+
+
+def unpack(packed, like):
+    """The inverse of ``pack``: the buffers of ``packed`` padded back to the shapes of
+    ``like`` and their sum trees rebuilt. Raises ValueError when they do not fit."""
+
+    def grow(small: Replay, full: Replay):
+        axis = full.size.ndim
+        if len(small.tree) != min(len(full.tree), 1):
+            raise ValueError("a stored replay buffer does not match this run's (prioritized or not)")
+
+        def pad(x, ref):
+            if x.ndim != ref.ndim or x.shape[axis] > ref.shape[axis]:
+                raise ValueError(f"a stored replay column of shape {x.shape} does not fit {ref.shape}")
+            widths = [(0, 0)] * x.ndim
+            widths[axis] = (0, ref.shape[axis] - x.shape[axis])
+            return jnp.pad(jnp.asarray(x, ref.dtype), widths)
+
+        data = jax.tree.map(pad, small.data, full.data)
+        tree = ()
+        if full.prioritized:
+            leaves = pad(small.tree[0], full.tree[0])
+            rebuild = lambda x: _inner_levels(x, full.capacity)
+            tree = jax.vmap(rebuild)(leaves) if axis else rebuild(leaves)
+        return full.replace(data=data, size=small.size, cursor=small.cursor, tree=tree)
+
+    return jax.tree.map(lambda s, f: grow(s, f) if _is_replay(f) else s, packed, like, is_leaf=_is_replay)

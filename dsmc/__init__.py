@@ -4,7 +4,14 @@ exact values of the induced Markov chain, and optimal values (thesis sections 4.
 from dsmc.bounds import hoeffding_half_width, sample_size, wilson_interval
 from dsmc.exact import ExactValues, OptimalValues, StateSpace, exact, optimal, policy_values, state_space
 from dsmc.heatmap import cell_map, save_heatmap
-from dsmc.policies import FunctionPolicy, GreedyPolicy, TablePolicy, greedy_q_policy, ppo_actor_policy
+from dsmc.policies import (
+    FunctionPolicy,
+    GreedyPolicy,
+    TablePolicy,
+    TimedTablePolicy,
+    greedy_q_policy,
+    ppo_actor_policy,
+)
 from dsmc.smc import EvalResult, evaluate, free_states, given_states, rollout_sums, start_states
 
 __all__ = [
@@ -15,6 +22,7 @@ __all__ = [
     "OptimalValues",
     "StateSpace",
     "TablePolicy",
+    "TimedTablePolicy",
     "evaluate",
     "exact",
     "free_states",

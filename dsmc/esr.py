@@ -20,7 +20,7 @@ import numpy as np
 from agents.dqn import DQN, DQNConfig
 from agents.ppo import PPO, PPOConfig
 from dsmc.exact import state_space
-from dsmc.pseudo import PseudoStates
+from dsmc.pseudo import PseudoStates, distance_quantiles
 from dsmc.stages import (
     Evaluator,
     StageConfig,
@@ -32,7 +32,9 @@ from dsmc.stages import (
     psi_of,
 )
 from dsmc.training import Carry, Starts, Trainer
-from racetrack_jax import EnvParams, Racetrack, load_track
+from racetrack_jax import COLLISION_RULES, EnvParams, Racetrack, load_track
+
+DIVERGENCE_ACTIONS = ("stop", "mark")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,6 +51,8 @@ class RunConfig:
     dqn: DQNConfig = DQNConfig()
     ppo: PPOConfig = PPOConfig()
     snapshot_every: int = 1_000
+    collision: str = "first-hit"  # racetrackgym's rule, or "any-wall" (the thesis's written one)
+    on_divergence: str = "stop"  # a seed's non-finite parameters stop the run, or "mark" it
     shard_seeds: bool = False  # lay the seed axis over the local devices
 
     def __post_init__(self):
@@ -56,11 +60,25 @@ class RunConfig:
             raise ValueError("episodes, seeds and max_steps must be positive")
         if not 0 <= self.noise <= 1:
             raise ValueError(f"noise must lie in [0, 1], got {self.noise}")
+        if self.collision not in COLLISION_RULES:
+            raise ValueError(f"collision must be one of {COLLISION_RULES}, got {self.collision!r}")
+        if self.on_divergence not in DIVERGENCE_ACTIONS:
+            raise ValueError(f"on_divergence must be one of {DIVERGENCE_ACTIONS}, got {self.on_divergence!r}")
         block = self.stage.interval
         if self.episodes % block:
             raise ValueError(f"episodes ({self.episodes}) must be a multiple of L ({block})")
         if self.snapshot_every % block:
             raise ValueError(f"snapshot_every ({self.snapshot_every}) must be a multiple of L ({block})")
+
+
+def replay_memory(config: RunConfig) -> float:
+    """Bytes of replay memory of a whole run (every seed), without building the run."""
+    if config.stage.learner == "ppo":
+        return 0.0
+    env = Racetrack(load_track(config.map))
+    params = EnvParams(max_steps=config.max_steps)
+    dqn = dataclasses.replace(config.dqn, replay=config.stage.replay)
+    return config.seeds * DQN(env, params, dqn, config.episodes).replay_bytes
 
 
 class Run:
@@ -71,14 +89,16 @@ class Run:
         stage = cfg.stage
         self.env = Racetrack(load_track(cfg.map))
         self.env_params = EnvParams(
-            noise_prob=cfg.noise, max_steps=cfg.max_steps, random_start=cfg.random_start
+            noise_prob=cfg.noise,
+            max_steps=cfg.max_steps,
+            random_start=cfg.random_start,
+            collision=cfg.collision,
         )
         track = self.env.track
         if stage.learner == "ppo":
             self.learner = PPO(self.env, self.env_params, cfg.ppo, cfg.episodes)
         else:
-            capacity = min(cfg.dqn.capacity, cfg.episodes * cfg.max_steps)
-            dqn = dataclasses.replace(cfg.dqn, replay=stage.replay, capacity=capacity)
+            dqn = dataclasses.replace(cfg.dqn, replay=stage.replay)
             self.learner = DQN(self.env, self.env_params, dqn, cfg.episodes)
         originals = track.free_cells if cfg.random_start else track.start_cells
         self.original_pos = originals
@@ -86,6 +106,8 @@ class Run:
         self.block = stage.interval
         self.budget = stage.pseudo_capacity(len(track.free_cells)) if stage.restarts else 0
         self.staged = stage.staged
+        self.n_cells = track.grid.size
+        self.goal_distance = track.goal_distance.ravel()
         self.pseudo = None
         if self.staged:
             self.space = state_space(self.env, self.env_params.collision)
@@ -137,7 +159,8 @@ class Run:
         vel = starts.vel.at[self.n_orig :].set(jnp.asarray(self.space.vel)[state])
         starts = starts.replace(pos=pos, vel=vel)
         if stage.method == "eidp":
-            return starts.replace(prob=eidp_probs(hs.e_orig, beta, hs.e_pseudo, valid, hs.psi, stage.eps_p))
+            probs = eidp_probs(hs.e_orig, beta, hs.e_pseudo, valid, hs.psi, stage.eps_p, stage.eidp_share)
+            return starts.replace(prob=probs)
         prio = eprp_priority(hs.e_orig, hs.e_pseudo, hs.psi, stage.eps_p, stage.alpha)
         return starts.replace(prob=eprp_probs(beta, valid), priority=prio)
 
@@ -150,11 +173,22 @@ class Run:
         return hs, self.refresh_starts(starts, hs)
 
     def _u_stage(self, lstate, hs, starts, key):
-        """Select, top up and evaluate the next pseudo set, clear C (lines 24-31)."""
+        """Select, top up and evaluate the next pseudo set, clear C (lines 24-31); and the
+        frontier: goal distances of the new pseudo states and of the states the learner
+        considered since the last U-stage."""
         hs = self.pseudo.select(hs)
         e_pseudo = self.evaluator(self.learner.policy(lstate), jnp.maximum(hs.pseudo, 0), key)
-        hs = hs.replace(e_pseudo=jnp.where(hs.pseudo >= 0, e_pseudo, 0.0))
-        return hs, self.refresh_starts(starts, hs)
+        valid = hs.pseudo >= 0
+        pseudo_cells = jnp.where(valid, self.pseudo.cells[jnp.maximum(hs.pseudo, 0)], self.n_cells)
+        per_cell = jnp.zeros(self.n_cells, jnp.int32).at[pseudo_cells].add(1, mode="drop")
+        frontier = {
+            "frontier_pseudo": distance_quantiles(per_cell, self.goal_distance),
+            "frontier_considered": distance_quantiles(
+                lstate.considered - hs.considered_mark, self.goal_distance
+            ),
+        }
+        hs = hs.replace(e_pseudo=jnp.where(valid, e_pseudo, 0.0), considered_mark=lstate.considered)
+        return hs, self.refresh_starts(starts, hs), frontier
 
     def _stages(self, carry: Carry, evaluate: bool, select: bool) -> tuple[Carry, dict]:
         """The L-stage (``evaluate``), then the U-stage (``select``), for all seeds."""
@@ -164,14 +198,16 @@ class Run:
             hs, starts = jax.vmap(self._l_stage)(carry.learner, hs, starts, keys[:, 1])
             record.update(e_orig=hs.e_orig, psi=hs.psi)
         if select:
-            hs, starts = jax.vmap(self._u_stage)(carry.learner, hs, starts, keys[:, 2])
-            record.update(pseudo=hs.pseudo, pseudo_qual=hs.pseudo_qual, e_pseudo=hs.e_pseudo)
+            hs, starts, frontier = jax.vmap(self._u_stage)(carry.learner, hs, starts, keys[:, 2])
+            record.update(pseudo=hs.pseudo, pseudo_qual=hs.pseudo_qual, e_pseudo=hs.e_pseudo, **frontier)
         return carry.replace(hook=hs, starts=starts, key=keys[:, 0]), record
 
     def _stage_point(self, carry: Carry):
         return self._stages(carry, True, self.config.stage.restarts)
 
     def _group_impl(self, carry: Carry, n_blocks: int, stages: bool, select: bool):
+        carry = carry.replace(learner=jax.vmap(self.learner.reset_metrics)(carry.learner))
+
         def one(carry, _):
             carry, records = self.trainer.block(carry, self.block)
             if stages:
@@ -180,6 +216,7 @@ class Run:
             return carry, records
 
         carry, records = jax.lax.scan(one, carry, None, length=n_blocks)
+        records = {**records, **jax.vmap(self.learner.diagnostics)(carry.learner)}  # [S] each
         extra = {}
         if select:
             carry, extra = self._stages(carry, False, True)
@@ -225,29 +262,60 @@ class Run:
         return calls
 
     def call(self, carry: Carry, step: dict):
-        """Run one planned call: returns the carry, block records [blocks, S, L] and the
-        stage records (per block for the L-stage, once for a selection). ``carry`` is
-        donated: use the returned one."""
+        """Run one planned call: returns the carry, block records [blocks, S, L] (with the
+        learner's per-call diagnostics ``loss``, ``q_abs_max``, ``params_finite``: [S]) and the
+        stage records (per block for the L-stage, once for a selection, with the frontier
+        ``frontier_pseudo`` / ``frontier_considered``: [S, 3] goal distances, min / 10th
+        percentile / median). ``carry`` is donated: use the returned one."""
         if step.get("point"):
             carry, record = self._point(carry)
             return carry, {}, record
         return self._group(carry, n_blocks=step["blocks"], stages=step["stages"], select=step["select"])
 
 
+class DivergenceError(RuntimeError):
+    """A seed's learner went non-finite; the message names the seed, call and values."""
+
+
+def diverged(records: dict) -> dict[int, str]:
+    """{seed: what went non-finite} from a call's diagnostics (empty when all are finite)."""
+    if "params_finite" not in records:
+        return {}
+    out = {}
+    for seed, ok in enumerate(np.asarray(records["params_finite"])):
+        loss, q = float(records["loss"][seed]), float(records["q_abs_max"][seed])
+        what = [name for name, bad in (("network parameters", not ok), ("loss", not math.isfinite(loss)),
+                                       ("max |Q|", not math.isfinite(q))) if bad]  # fmt: skip
+        if what:
+            out[seed] = f"non-finite {', '.join(what)} (mean loss {loss:.3g}, max |Q| {q:.3g})"
+    return out
+
+
 def train(config: RunConfig, key: jax.Array) -> tuple[Carry, dict]:
     """A whole run, ``config.seeds`` seeds vmapped: the final carry and the records of every
-    call, concatenated along the episode axis ([S, episodes] for the per-episode ones)."""
+    call, concatenated along the episode axis ([S, episodes] for the per-episode ones);
+    ``stages``: each call's stage records; ``calls``: each training call's diagnostics
+    (mean loss, max |Q|, finite parameters, per seed). A seed whose learner goes
+    non-finite raises DivergenceError (``on_divergence="stop"``) or is listed in
+    ``diverged_seeds`` (``"mark"``)."""
     run = Run(config)
     carry = run.init(key)
-    episodes, stages = [], []
+    episodes, stages, calls, marked = [], [], [], {}
+    start = 0
     for step in run.plan():
         carry, records, extra = run.call(carry, step)
         if records:
             episodes.append(
                 {k: np.asarray(records[k]) for k in ("discounted_return", "length", "outcome", "region")}
             )
+            calls.append({k: np.asarray(records[k]) for k in ("loss", "q_abs_max", "params_finite")})
+            for seed, what in diverged(records).items():
+                if config.on_divergence == "stop":
+                    raise DivergenceError(f"seed {seed} diverged in episodes {start}-{step['end']}: {what}")
+                marked.setdefault(seed, step["end"])
         stages.append(jax.tree.map(np.asarray, extra))
+        start = step["end"]
     per_episode = {
         k: np.concatenate([np.concatenate(list(r[k]), axis=-1) for r in episodes], -1) for k in episodes[0]
     }
-    return carry, {**per_episode, "stages": stages}
+    return carry, {**per_episode, "stages": stages, "calls": calls, "diverged_seeds": sorted(marked)}

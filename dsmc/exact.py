@@ -10,17 +10,27 @@ action with probability 1 - noise_prob and the no-op (action 4) otherwise (secti
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from dsmc.policies import TablePolicy, as_policy
+from dsmc.policies import TablePolicy, TimedTablePolicy, as_policy, is_timed
 from dsmc.smc import GAMMA
-from racetrack_jax import ACCELERATIONS, CRASHED, GOAL_REACHED, N_ACTIONS, RUNNING, EnvParams, Racetrack
+from racetrack_jax import (
+    ACCELERATIONS,
+    CRASHED,
+    GOAL_REACHED,
+    N_ACTIONS,
+    NOOP_ACTION,
+    RUNNING,
+    EnvParams,
+    Racetrack,
+    dense_state_index,
+)
 
-NOOP = 4
 _UNCOVERED = -2  # a running successor outside the velocity range of the dense index
 
 
@@ -35,16 +45,13 @@ class StateIndex:
 
     def __call__(self, pos: jax.Array, vel: jax.Array) -> jax.Array:
         pos, vel = jnp.asarray(pos, jnp.int32), jnp.asarray(vel, jnp.int32)
-        side = 2 * self.speed + 1
         inside = (
             (pos[..., 0] >= 0) & (pos[..., 0] < self.height) & (pos[..., 1] >= 0) & (pos[..., 1] < self.width)
         )
         inside &= jnp.all(jnp.abs(vel) <= self.speed, axis=-1)
-        cell = jnp.clip(pos[..., 0], 0, self.height - 1) * self.width + jnp.clip(
-            pos[..., 1], 0, self.width - 1
-        )
-        v = jnp.clip(vel + self.speed, 0, side - 1)
-        return jnp.where(inside, self.dense[(cell * side + v[..., 0]) * side + v[..., 1]], -1)
+        on_pos = jnp.clip(pos, 0, jnp.asarray([self.height - 1, self.width - 1]))
+        key = dense_state_index(on_pos, jnp.clip(vel, -self.speed, self.speed), self.width, self.speed)
+        return jnp.where(inside, self.dense[key], -1)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -100,7 +107,7 @@ def _build_state_space(env: Racetrack, collision: str) -> StateSpace:
     cand_vel = np.tile(vgrid, (len(cells), 1))
 
     def dense_of(pos, vel):
-        return ((pos[..., 0] * width + pos[..., 1]) * side + vel[..., 0] + speed) * side + vel[..., 1] + speed
+        return dense_state_index(pos, vel, width, speed)
 
     new_vel = cand_vel[:, None, :] + ACCELERATIONS[None]
     new_pos = cand_pos[:, None, :] + new_vel
@@ -199,16 +206,26 @@ def _move_values(outcome, succ, grp, ret, ret_sq, last, params):
 
 
 def policy_values(succ, outcome, actions, params: EnvParams):
-    """Traceable backward induction for the chain of ``actions`` (int32[S]): max_steps
-    steps of gathers. Returns float32[S] GRP, expected return, return variance."""
+    """Traceable backward induction for the chain of ``actions``: int32[S] (stationary) or
+    int32[T, S] (row t: the action after t steps, ``TimedTablePolicy``): max_steps steps
+    of gathers. Returns float32[S] GRP, expected return, return variance of a fresh
+    episode from each state."""
     rows = jnp.arange(succ.shape[0])[:, None]
-    moves = jnp.stack([actions, jnp.full_like(actions, NOOP)], -1)  # [S, 2]: chosen, noise
-    out, nxt = outcome[rows, moves], succ[rows, moves]
     prob = jnp.stack([1.0 - params.noise_prob, params.noise_prob])
+    timed = actions.ndim == 2
+
+    def moves_at(k):
+        # the decision with k + 1 steps left is taken after max_steps - 1 - k steps
+        chosen = actions[jnp.clip(params.max_steps - 1 - k, 0, actions.shape[0] - 1)] if timed else actions
+        moves = jnp.stack([chosen, jnp.full_like(chosen, NOOP_ACTION)], -1)  # [S, 2]: chosen, noise
+        return outcome[rows, moves], succ[rows, moves]
+
+    fixed = None if timed else moves_at(0)
 
     def backward(k, values):
         # iteration k turns the values with k steps left into those with k + 1 left;
         # with one step left (k == 0) a move that does not end the episode hits the cap
+        out, nxt = moves_at(k) if timed else fixed
         g, r, r2 = _move_values(out, nxt, *values, k == 0, params)
         return g @ prob, r @ prob, r2 @ prob
 
@@ -217,9 +234,17 @@ def policy_values(succ, outcome, actions, params: EnvParams):
     return grp, ret, jnp.maximum(ret_sq - ret**2, 0.0)
 
 
+def policy_actions(policy, obs: jax.Array) -> jax.Array:
+    """The actions of ``policy`` at every state of ``obs``: int32[S], or int32[T, S] for a
+    time-indexed policy."""
+    if is_timed(policy):
+        return policy.actions
+    return policy(obs)
+
+
 @jax.jit
 def _exact_jit(succ, outcome, obs, policy, params):
-    return policy_values(succ, outcome, policy(obs), params)
+    return policy_values(succ, outcome, policy_actions(policy, obs), params)
 
 
 def exact(env: Racetrack, params: EnvParams, policy) -> ExactValues:
@@ -234,55 +259,62 @@ def exact(env: Racetrack, params: EnvParams, policy) -> ExactValues:
 
 @struct.dataclass
 class OptimalValues(ExactValues):
-    """Maximum GRP (``grp``) and, separately, maximum expected return (``ret``) per state;
-    ``var`` is the return variance of ``policy``.
+    """Maximum GRP within max_steps (``grp``) and maximum expected return (``ret``) per
+    state, with a policy that attains each; ``var`` is the return variance of
+    ``return_policy``.
 
-    ``policy`` is greedy in the optimal return (ties broken by GRP): a stationary policy
-    that attains ``ret``. The GRP maximum needs a plan that depends on the time left, so
-    no stationary policy need reach ``grp``; the discounted return rewards fast, safe
-    routes, and this policy comes close (exact GRP from maze's start 0.77 vs 0.80 at
-    noise 0.25). Greedy in the full-horizon GRP instead would be far worse (0.56): with
-    100 steps left, dawdling costs no GRP."""
+    ``grp_policy`` attains ``grp`` exactly: the GRP maximum needs a plan that depends on
+    the time left (with many steps left dawdling costs no GRP, near the cap it does), so it
+    is a ``TimedTablePolicy``; among actions within 1e-6 of the maximum GRP it takes the one
+    best in the optimal return. ``return_policy`` is stationary, greedy in the optimal
+    return (ties broken by GRP), and attains ``ret``."""
 
-    policy: TablePolicy = None
+    grp_policy: TimedTablePolicy = None
+    return_policy: TablePolicy = None
 
 
-@jax.jit
-def _optimal_jit(succ, outcome, params):
+@partial(jax.jit, static_argnames="horizon")
+def _optimal_jit(succ, outcome, params, horizon: int):
     n_states = succ.shape[0]
-    noop = jnp.full((n_states, N_ACTIONS), NOOP)
+    noop = jnp.full((n_states, N_ACTIONS), NOOP_ACTION)
     acts = jnp.broadcast_to(jnp.arange(N_ACTIONS), (n_states, N_ACTIONS))
     rows = jnp.arange(n_states)[:, None]
+    zeros = jnp.zeros(n_states)
 
-    def q_values(values, k):  # k as in policy_values
+    def q_values(values, k):  # k steps left before this decision, as in policy_values
         g, r, r2 = _move_values(outcome[rows, acts], succ[rows, acts], *values, k == 0, params)
         g0, r0, r20 = _move_values(outcome[rows, noop], succ[rows, noop], *values, k == 0, params)
         p = params.noise_prob
         return (1 - p) * g + p * g0, (1 - p) * r + p * r0, (1 - p) * r2 + p * r20
 
-    def backward(k, carry):
+    def backward(carry, k):
         best_grp, best_ret = carry
-        zeros = jnp.zeros(n_states)
         q_grp = q_values((best_grp, zeros, zeros), k)[0]
         q_ret = q_values((zeros, best_ret, zeros), k)[1]
-        return q_grp.max(-1), q_ret.max(-1)
+        top = q_grp >= q_grp.max(-1, keepdims=True) - 1e-6
+        grp_action = jnp.argmax(jnp.where(top, q_ret, -jnp.inf), -1).astype(jnp.int32)
+        return (q_grp.max(-1), q_ret.max(-1)), (grp_action, q_grp, q_ret)
 
-    zeros = jnp.zeros(n_states)
-    best_grp, best_ret = jax.lax.fori_loop(0, params.max_steps - 1, backward, (zeros, zeros))
-    zeros = jnp.zeros(n_states)
-    q_grp = q_values((best_grp, zeros, zeros), params.max_steps - 1)[0]
-    q_ret = q_values((zeros, best_ret, zeros), params.max_steps - 1)[1]
+    (best_grp, best_ret), (grp_actions, q_grp, q_ret) = jax.lax.scan(
+        backward, (zeros, zeros), jnp.arange(horizon)
+    )
+    q_grp, q_ret = q_grp[-1], q_ret[-1]  # a fresh episode: horizon steps left
     top = q_ret >= q_ret.max(-1, keepdims=True) - 1e-4
-    actions = jnp.argmax(jnp.where(top, q_grp, -jnp.inf), -1).astype(jnp.int32)
-    return q_grp.max(-1), q_ret.max(-1), actions
+    ret_actions = jnp.argmax(jnp.where(top, q_grp, -jnp.inf), -1).astype(jnp.int32)
+    # scan row k decides with k + 1 steps left, i.e. after horizon - 1 - k steps
+    return best_grp, best_ret, grp_actions[::-1], ret_actions
 
 
 def optimal(env: Racetrack, params: EnvParams) -> OptimalValues:
     """Value iteration over the MDP (all 9 actions): the maximum GRP within max_steps and
-    the maximum expected discounted return from every reachable state, with a policy."""
+    the maximum expected discounted return from every reachable state, with policies that
+    attain them (``grp_policy``, ``return_policy``)."""
     space = state_space(env, params.collision)
     succ, outcome = jnp.asarray(space.succ), jnp.asarray(space.outcome)
-    grp, ret, actions = _optimal_jit(succ, outcome, params)
-    policy = TablePolicy(index=space.index, actions=actions)
-    _, _, var = jax.jit(policy_values)(succ, outcome, actions, params)
-    return OptimalValues(grp=grp, ret=ret, var=var, index=space.index, policy=policy)
+    grp, ret, grp_actions, ret_actions = _optimal_jit(succ, outcome, params, int(params.max_steps))
+    grp_policy = TimedTablePolicy(index=space.index, actions=grp_actions)
+    return_policy = TablePolicy(index=space.index, actions=ret_actions)
+    _, _, var = jax.jit(policy_values)(succ, outcome, ret_actions, params)
+    return OptimalValues(
+        grp=grp, ret=ret, var=var, index=space.index, grp_policy=grp_policy, return_policy=return_policy
+    )

@@ -13,6 +13,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from racetrack_jax import NOOP_ACTION
+
 
 @struct.dataclass
 class GreedyPolicy:
@@ -34,7 +36,34 @@ class TablePolicy:
 
     def __call__(self, obs: jax.Array) -> jax.Array:
         state = self.index(obs[..., :2].astype(jnp.int32), obs[..., 2:4].astype(jnp.int32))
-        return jnp.where(state >= 0, self.actions[jnp.maximum(state, 0)], 4).astype(jnp.int32)
+        return jnp.where(state >= 0, self.actions[jnp.maximum(state, 0)], NOOP_ACTION).astype(jnp.int32)
+
+
+@struct.dataclass
+class TimedTablePolicy:
+    """An action per (step t, state of a ``StateSpace``): ``policy(obs, t)``; no-op outside
+    the space, the last row for t beyond the table. ``dsmc.optimal``'s GRP-optimal plan."""
+
+    index: Any
+    actions: jax.Array  # int32[T, S]: row t is the action after t steps
+    timed = True
+
+    def __call__(self, obs: jax.Array, t: jax.Array) -> jax.Array:
+        state = self.index(obs[..., :2].astype(jnp.int32), obs[..., 2:4].astype(jnp.int32))
+        row = jnp.clip(t, 0, self.actions.shape[0] - 1)
+        found = self.actions[row, jnp.maximum(state, 0)]
+        return jnp.where(state >= 0, found, NOOP_ACTION).astype(jnp.int32)
+
+
+def is_timed(policy) -> bool:
+    """Whether ``policy`` takes the step count: ``policy(obs, t)`` instead of ``policy(obs)``."""
+    return getattr(policy, "timed", False)
+
+
+def act(policy, obs: jax.Array, t: jax.Array) -> jax.Array:
+    """The policy's actions at observations ``obs`` after ``t`` steps (t ignored by
+    stationary policies)."""
+    return policy(obs, t) if is_timed(policy) else policy(obs)
 
 
 @struct.dataclass
@@ -59,7 +88,7 @@ def ppo_actor_policy(apply_fn: Callable, params: Any) -> GreedyPolicy:
 
 def as_policy(policy) -> Any:
     """Policies from this module pass through; a bare function becomes a FunctionPolicy."""
-    if isinstance(policy, GreedyPolicy | TablePolicy | FunctionPolicy):
+    if isinstance(policy, GreedyPolicy | TablePolicy | TimedTablePolicy | FunctionPolicy):
         return policy
     if callable(policy):
         return FunctionPolicy(fn=policy)

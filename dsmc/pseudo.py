@@ -19,12 +19,12 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
-from agents.dqn import outcome_reward
 from agents.rnd import RND, RNDState
 from dsmc.stages import StageConfig
-from racetrack_jax import CRASHED, GOAL_REACHED
+from racetrack_jax import CRASHED, is_terminal, outcome_reward
 
 NEG = -jnp.inf
 
@@ -47,6 +47,7 @@ class StageState:
     sets: jax.Array  # int32: pseudo sets selected so far
     e_orig: jax.Array  # float32[R_O]: E(J_O)
     psi: jax.Array  # float32
+    considered_mark: jax.Array  # int32[H * W]: the learner's considered counts at the last U-stage
 
 
 # --- selection under a distance limit -------------------------------------------------
@@ -129,10 +130,16 @@ def crash_scores(count, cells, n_cells, key):
     return jnp.where(count > 0, score, NEG)
 
 
-def random_scores(count, key):
-    """Random strategy (Algorithm 8): minus the time a state first enters the walk."""
+def random_scores(count, key, candidates: str = "set"):
+    """Random strategy (Algorithm 8): minus the time a state first enters the walk over C
+    in random order, each entry kept with probability 1/2. ``set``: a state with a
+    candidate entry is in C once (one coin); ``multiset``: once per entry, so it enters at
+    the first of its Binomial(count, 1/2) kept entries."""
     k_keep, k_time = jax.random.split(key)
-    kept = jax.random.binomial(k_keep, count.astype(jnp.float32), 0.5)
+    entries = (
+        count.astype(jnp.float32) if candidates == "multiset" else jnp.minimum(count, 1).astype(jnp.float32)
+    )
+    kept = jax.random.binomial(k_keep, entries, 0.5)
     u = jax.random.uniform(k_time, count.shape, minval=1e-12)
     time = 1 - u ** (1 / jnp.maximum(kept, 1))
     return jnp.where(kept > 0, -time, NEG)
@@ -145,8 +152,7 @@ class PseudoStates:
         self.env, self.env_params, self.space, self.config = env, env_params, space, config
         self.budget, self.n_sets = budget, n_sets
         self.original = jnp.asarray(original)  # bool[S]: the original initial states
-        height, width = env.track.shape
-        self.cells = jnp.asarray(space.pos[:, 0] * width + space.pos[:, 1], jnp.int32)
+        self.cells = jnp.asarray(env.track.cell_index(space.pos), jnp.int32)
         self.features = jnp.asarray(jnp.concatenate([space.pos, space.vel], -1), jnp.float32)
         self.rnd = RND(env) if config.strategy == "novelty" else None
         self.uniforms = 1 if config.strategy == "random" else 0  # the random strategy's coin
@@ -169,6 +175,7 @@ class PseudoStates:
             sets=jnp.int32(0),
             e_orig=jnp.zeros(n_orig),
             psi=jnp.float32(0.0),
+            considered_mark=jnp.zeros(self.env.track.grid.size, jnp.int32),
         )
 
     # --- selectCandidate (called on every transition) ---------------------------------
@@ -196,7 +203,7 @@ class PseudoStates:
         obs = self.env.observation(item.pos, item.vel)
         if strategy == "value":
             next_obs = self.env.observation(item.next_pos, item.next_vel)
-            terminal = (item.outcome == GOAL_REACHED) | (item.outcome == CRASHED)
+            terminal = is_terminal(item.outcome)
             reward = outcome_reward(item.outcome, self.env_params)
             next_value = jnp.where(terminal, reward, learner.value(lstate, next_obs))
             quality = info["value"] - next_value  # drop(s_t, s_t+1) = V(s_t) - V(s_t+1)
@@ -209,7 +216,7 @@ class PseudoStates:
     def scores(self, hs: StageState, key: jax.Array) -> jax.Array:
         strategy = self.config.strategy
         if strategy == "random":
-            return random_scores(hs.count, key)
+            return random_scores(hs.count, key, self.config.candidates)
         if strategy == "crash":
             return crash_scores(hs.count, self.cells, self.env.track.grid.size, key)
         return hs.qual
@@ -245,3 +252,21 @@ class PseudoStates:
             count=jnp.zeros_like(hs.count),
             qual=jnp.full_like(hs.qual, NEG),
         )
+
+
+# --- the frontier: how close to the goal the pseudo states and the training come --------
+FRONTIER_QUANTILES = (0.0, 0.1, 0.5)  # min, 10th percentile, median
+
+
+def distance_quantiles(weight: jax.Array, distance: np.ndarray) -> jax.Array:
+    """float32[3]: the weighted min, 10th percentile and median of the per-cell path
+    distance to the goal (``Track.goal_distance``, flat) under per-cell weights int[H*W];
+    NaN where every weight is 0 (cells without a path count as unweighted)."""
+    order = np.argsort(distance, kind="stable")
+    reachable = distance[order] >= 0
+    w = jnp.where(reachable, weight[order], 0).astype(jnp.float32)
+    cumulative = jnp.cumsum(w)
+    total = cumulative[-1]
+    at = [jnp.searchsorted(cumulative, jnp.maximum(q * total, 0.5), side="left") for q in FRONTIER_QUANTILES]
+    found = jnp.asarray(distance[order], jnp.float32)[jnp.minimum(jnp.stack(at), len(order) - 1)]
+    return jnp.where(total > 0, found, jnp.nan)

@@ -12,7 +12,7 @@ import numpy as np
 from flax import struct
 
 from dsmc.bounds import hoeffding_half_width, sample_size
-from dsmc.policies import as_policy
+from dsmc.policies import act, as_policy
 from racetrack_jax import CRASHED, GOAL_REACHED, STEP_CAP, EnvParams, Racetrack
 
 GAMMA = 0.99
@@ -90,7 +90,7 @@ def rollout_sums(env, params, policy, pos, vel, key, runs: int, chunk: int = DEF
 
     def body(carry):
         state, episode = carry["state"], carry["episode"]
-        action = policy(env.get_obs(state))
+        action = act(policy, env.get_obs(state), state.t)
         noisy = env.sample_noise(jax.random.fold_in(key, carry["t"]), params, (slots,))
         _, state, reward, done, _ = env.step_with_noise(state, action, noisy, params)
         ret = carry["ret"] + carry["discount"] * reward

@@ -19,6 +19,8 @@ PROPERTIES = ("grp", "return")
 STRATEGIES = ("random", "crash", "value", "novelty")
 LIMITS = ("single", "regions2", "regions3", "max")
 ENGINES = ("smc", "exact")
+EIDP_SHARES = ("psi", "joint")
+CANDIDATE_SETS = ("set", "multiset")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -30,6 +32,16 @@ class StageConfig:
     from [crash reward, goal reward] to [0, 1]). ``B`` = None means |free cells| / 4;
     ``L``, ``eps`` and ``psi_min`` = None mean 100 / 500, 0.05 / 4 (G / R) and 0.2 / 0.4
     (DQN / PPO). ``evaluation``: ``smc`` or ``exact``.
+
+    Two readings of the thesis where its text allows both:
+    ``eidp_share``: ``psi`` (default) normalises p(J) within the original and within the
+    pseudo regions, so pseudo states get exactly the share psi; ``joint`` computes p(J) as in
+    EID over all regions together and then scales by 1 - psi or psi (section 5.2's "compute
+    p(J) ... as in the EID algorithm, and then scale each p(J) with regard to psi"), which
+    gives the many pseudo regions most of the mass. ``candidates`` (random strategy):
+    ``set`` (default) holds each visited state once, as Algorithm 7 line 1 and section 5.2
+    say ("initialize set of candidates C", "add it to the set"), so a state's chance to be
+    picked does not grow with its visits; ``multiset`` keeps one entry per kept visit.
     """
 
     learner: str = "dqn"
@@ -49,6 +61,8 @@ class StageConfig:
     eps: float | None = None
     kappa: float = 0.05
     evaluation: str = "smc"
+    eidp_share: str = "psi"
+    candidates: str = "set"
 
     def __post_init__(self):
         for name, allowed in (
@@ -56,6 +70,8 @@ class StageConfig:
             ("method", METHODS),
             ("prop", PROPERTIES),
             ("evaluation", ENGINES),
+            ("eidp_share", EIDP_SHARES),
+            ("candidates", CANDIDATE_SETS),
         ):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
@@ -139,13 +155,22 @@ def eid_probs(e: jax.Array, beta: jax.Array, eps_p: float, valid: jax.Array | No
     return weight / jnp.maximum(weight.sum(), 1e-30)
 
 
-def eidp_probs(e_orig, beta_orig, e_pseudo, valid_pseudo, psi, eps_p) -> jax.Array:
-    """p'(J) = (1 - psi) p(J) on original, psi p(J) on pseudo regions, p within each group
-    (section 5.2); all mass on the originals while there are no pseudo states."""
+def eidp_probs(e_orig, beta_orig, e_pseudo, valid_pseudo, psi, eps_p, share: str = "psi") -> jax.Array:
+    """p'(J) = (1 - psi) p(J) on original, psi p(J) on pseudo regions (section 5.2); all
+    mass on the originals while there are no pseudo states. ``share``: ``psi``: p within
+    each group (the pseudo share is psi); ``joint``: p over all regions together, then
+    scaled and renormalised (see ``StageConfig``)."""
+    share_p = jnp.where(valid_pseudo.any(), psi, 0.0)
+    if share == "joint":
+        beta = jnp.concatenate([beta_orig, jnp.ones_like(e_pseudo)])
+        valid = jnp.concatenate([jnp.ones_like(e_orig, bool), valid_pseudo])
+        p = eid_probs(jnp.concatenate([e_orig, e_pseudo]), beta, eps_p, valid)
+        n = e_orig.shape[0]
+        scaled = jnp.concatenate([(1 - share_p) * p[:n], share_p * p[n:]])
+        return scaled / jnp.maximum(scaled.sum(), 1e-30)
     p_orig = eid_probs(e_orig, beta_orig, eps_p)
     p_pseudo = eid_probs(e_pseudo, jnp.ones_like(e_pseudo), eps_p, valid_pseudo)
-    share = jnp.where(valid_pseudo.any(), psi, 0.0)
-    return jnp.concatenate([(1 - share) * p_orig, share * p_pseudo])
+    return jnp.concatenate([(1 - share_p) * p_orig, share_p * p_pseudo])
 
 
 def eprp_probs(mu_orig, valid_pseudo) -> jax.Array:

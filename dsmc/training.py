@@ -174,6 +174,7 @@ class Trainer:
                 pos=env_state.pos,
                 vel=env_state.vel,
                 action=action,
+                noisy=noisy,
                 next_pos=next_state.pos,
                 next_vel=next_state.vel,
                 outcome=next_state.outcome,

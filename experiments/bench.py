@@ -121,7 +121,7 @@ def bench_dsmc(args) -> dict:
     space = dsmc.state_space(env)
     space_seconds = time.perf_counter() - start
     best = dsmc.optimal(env, params)  # the policy: optimal return, a non-trivial GRP map
-    policy = best.policy
+    policy = best.return_policy
     pos, vel = dsmc.free_states(env)
     runs = dsmc.sample_size(0.05, 0.05)
     keys = iter(jax.random.split(jax.random.key(0), args.repeats + 1))
@@ -309,8 +309,8 @@ def bench_replay(args) -> dict:
     capacity, batch, k, n_seeds, cycles = 1 << args.log_capacity, 512, 4, 5, 200
     zeros2 = jnp.zeros((k, 2), jnp.int8)
     chunk = rb.Transition(
-        pos=zeros2, vel=zeros2, action=jnp.zeros(k, jnp.int8), next_pos=zeros2, next_vel=zeros2,
-        outcome=jnp.zeros(k, jnp.int8), region=jnp.zeros(k, jnp.int32),
+        pos=zeros2, vel=zeros2, action=jnp.zeros(k, jnp.int8), noisy=jnp.zeros(k, bool), next_pos=zeros2,
+        next_vel=zeros2, outcome=jnp.zeros(k, jnp.int8), region=jnp.zeros(k, jnp.int32),
     )  # fmt: skip
 
     def ours_cycle(replay, key):

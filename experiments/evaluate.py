@@ -51,13 +51,22 @@ def start_grp_curves(env, train_params, learner, n_seeds: int, episodes: int, ke
     return curves, carry, records
 
 
-def final_evaluation(run, job, folder: Path, plan: list[dict], carry, engine: str = "exact") -> dict:
+def final_evaluation(
+    run, job, folder: Path, plan: list[dict], carry, engine: str = "exact", diverged_seeds=()
+) -> dict:
+    """The best snapshot (primary metric; ties broken by initial GRP, then by global GRP)
+    of the seeds that did not diverge, described; ``row`` is its results-table row."""
     env, params, cfg = run.env, run.env_params, job.config
+    healthy = [s for s in range(cfg.seeds) if s not in set(diverged_seeds)]
+    if not healthy:
+        raise ValueError(f"every seed of {job.slug} diverged: no snapshot to evaluate")
     template = run.learner.policy(jax.tree.map(lambda x: x[0], carry.learner))
     treedef = jax.tree.structure(template.params)
     orig = jnp.asarray(run.original_pos)
     orig_vel = jnp.zeros_like(orig)
-    scores, curves = [], {"episode": [], "mean_return": [], "e_orig": [], "psi": [], "pseudo_share": []}
+    names = ("episode", "mean_return", "e_orig", "psi", "pseudo_share", "frontier_episode", "frontier_pseudo")
+    names += ("frontier_considered", "call_episode", "loss", "q_abs_max")
+    scores, curves = [], {name: [] for name in names}
     pseudo_count = np.zeros((cfg.seeds, env.track.grid.size))
     key = jax.random.key(1)
     for i, step in enumerate(plan):
@@ -73,15 +82,21 @@ def final_evaluation(run, job, folder: Path, plan: list[dict], carry, engine: st
                     curves["e_orig"].append(arrays["rec_e_orig"][b].mean(-1))
                     curves["psi"].append(arrays["rec_psi"][b])
         if "stage_pseudo" in arrays:
-            width = env.track.shape[1]
             for s, states in enumerate(arrays["stage_pseudo"]):
                 states = states[states >= 0]
-                cells = run.space.pos[states, 0] * width + run.space.pos[states, 1]
-                np.add.at(pseudo_count[s], cells, 1)
+                np.add.at(pseudo_count[s], env.track.cell_index(run.space.pos[states]), 1)
+        if "stage_frontier_pseudo" in arrays:
+            curves["frontier_episode"].append(step["end"])
+            curves["frontier_pseudo"].append(arrays["stage_frontier_pseudo"])  # [S, 3]
+            curves["frontier_considered"].append(arrays["stage_frontier_considered"])
+        if "rec_loss" in arrays:
+            curves["call_episode"].append(step["end"])
+            curves["loss"].append(arrays["rec_loss"])
+            curves["q_abs_max"].append(arrays["rec_q_abs_max"])
         if step.get("point"):
             continue
         leaves = [arrays[f"param{j:03d}"] for j in range(treedef.num_leaves)]
-        for s in range(cfg.seeds):
+        for s in healthy:
             policy = template.replace(params=jax.tree.unflatten(treedef, [x[s] for x in leaves]))
             key, sub = jax.random.split(key)
             grp, ret, var = _values(env, params, policy, orig, orig_vel, engine, sub)
@@ -97,15 +112,18 @@ def final_evaluation(run, job, folder: Path, plan: list[dict], carry, engine: st
                 }
             )
     metric = "grp" if cfg.stage.prop == "grp" else "ret"
-    best = max(scores, key=lambda r: (r[metric], r["grp"]))
+    top = max((r[metric], r["grp"]) for r in scores)
+    tied = [r for r in scores if (r[metric], r["grp"]) == top]
     free = jnp.asarray(env.track.free_cells)
-    g_grp, g_ret, _ = _values(env, params, best["policy"], free, jnp.zeros_like(free), engine, key)
+    global_of = lambda r: _values(env, params, r["policy"], free, jnp.zeros_like(free), engine, key)
+    described = [(global_of(r), r) for r in tied]  # a tie (all at 0, say): the best global GRP
+    (g_grp, g_ret, _), best = max(described, key=lambda x: float(np.mean(x[0][0])))
     optimal = dsmc.optimal(env, params)
     optimal_initial = float(np.asarray(optimal.grp_at(orig, orig_vel)).mean())
     height, width = env.track.shape
     global_grp = np.full(height * width, np.nan)
     global_ret = np.full(height * width, np.nan)
-    flat = np.asarray(free[:, 0] * width + free[:, 1])
+    flat = np.asarray(env.track.cell_index(free))
     global_grp[flat], global_ret[flat] = g_grp, g_ret
     considered = np.asarray(carry.learner.considered)[best["seed"]]
     results.atomic_savez(
@@ -140,8 +158,16 @@ def final_evaluation(run, job, folder: Path, plan: list[dict], carry, engine: st
         if optimal_initial > 0
         else float("nan"),
         "final_eval": engine,
+        "tied_snapshots": len(tied),
+        "diverged_seeds": " ".join(str(s) for s in diverged_seeds),
+        "collision": cfg.collision,
+        "per_refresh": bool(cfg.dqn.per_refresh) if stage.learner == "dqnpr" else "",
     }
     per_seed = {}
     for r in scores:
         per_seed.setdefault(r["seed"], []).append(float(r[metric]))
-    return {"row": row, "best_by_seed": {str(s): max(v) for s, v in per_seed.items()}}
+    return {
+        "row": row,
+        "best_by_seed": {str(s): max(v) for s, v in per_seed.items()},
+        "diverged_seeds": list(diverged_seeds),
+    }

@@ -48,8 +48,31 @@ def _bars(rows, maps, column, title, folder, name):
     return _save(fig, folder, name)
 
 
+def best_limit_rows(rows: list[dict]) -> list[dict]:
+    """Thesis Figures 6.x: per map and method (EIDP / EPRP, G / R, learner), one row per
+    strategy, the distance limit of the best initial GRP (initial return for R; Appendix
+    A.2's selection of the best-performing configuration); baselines (method none) and
+    methods without pseudo states kept as they are."""
+    metric = lambda r: float(r["initial_grp"] if r.get("prop", "grp") == "grp" else r["initial_return"])
+    best: dict[tuple, dict] = {}
+    for r in rows:
+        if not r.get("strategy"):
+            best[(r["map"], r["agent"])] = r
+            continue
+        key = (r["map"], r["learner"], r["method"], r["prop"], r["strategy"])
+        if key not in best or metric(r) > metric(best[key]):
+            best[key] = r
+    picked = list(best.values())
+    return [
+        {**r, "agent": f"{r['method'].upper()}-{r['prop'][0].upper()} {r['strategy']} ({r['limit']})"}
+        if r.get("strategy")
+        else r
+        for r in picked
+    ]
+
+
 def _curves(out: Path, rows, map_name, folder):
-    fig, axes = plt.subplots(1, 3, figsize=(15, 3.4))
+    fig, axes = plt.subplots(1, 5, figsize=(25, 3.4))
     for row in rows:
         if row["map"] != map_name:
             continue
@@ -64,14 +87,40 @@ def _curves(out: Path, rows, map_name, folder):
                 axes[1].plot(episode[-n:], c["e_orig"].mean(-1), label=f"{row['agent']} E(J_O)")
                 axes[1].plot(episode[-n:], c["psi"].mean(-1), "--", label=f"{row['agent']} psi")
             axes[2].plot(episode, c["pseudo_share"].mean(-1), label=row["agent"])
-    for ax, title in zip(
-        axes,
-        ("mean discounted return per block", "evaluations and psi", "share of pseudo starts"),
-        strict=True,
-    ):
+            if "frontier_pseudo" in c:  # [stages, S, 3]: min, 10th percentile, median
+                line = axes[3].plot(
+                    c["frontier_episode"],
+                    np.nanmin(c["frontier_pseudo"][..., 0], -1),
+                    label=f"{row['agent']} min",
+                )
+                axes[3].plot(
+                    c["frontier_episode"],
+                    np.nanmedian(c["frontier_pseudo"][..., 2], -1),
+                    ":",
+                    color=line[0].get_color(),
+                    label=f"{row['agent']} median",
+                )
+            if "loss" in c:
+                line = axes[4].semilogy(c["call_episode"], c["loss"].mean(-1), label=f"{row['agent']} loss")
+                axes[4].semilogy(
+                    c["call_episode"],
+                    c["q_abs_max"].max(-1),
+                    "--",
+                    color=line[0].get_color(),
+                    label=f"{row['agent']} max |Q|",
+                )
+    titles = (
+        "mean discounted return per block",
+        "evaluations and psi",
+        "share of pseudo starts",
+        "pseudo states' goal distance",
+        "mean loss and max |Q| per call",
+    )
+    for ax, title in zip(axes, titles, strict=True):
         ax.set_title(title)
         ax.set_xlabel("episode")
-    for ax in axes[:2]:
+    axes[3].set_ylabel("path distance to the goal (cells)")
+    for ax in axes[:2].tolist() + axes[3:].tolist():
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize="x-small")
     return _save(fig, folder, f"curves_{map_name}")
@@ -123,17 +172,33 @@ def build_report(out: Path) -> Path:
         "global_return",
         "best_seed",
         "best_episode",
+        "diverged_seeds",
     ]
     lines += ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     for r in rows:
         cells = [
-            r[c] if c in ("agent", "map", "best_seed", "best_episode") else f"{float(r[c]):.3f}"
+            r.get(c, "")
+            if c in ("agent", "map", "best_seed", "best_episode", "diverged_seeds")
+            else f"{float(r[c]):.3f}"
             for c in columns
         ]
         lines.append("| " + " | ".join(cells) + " |")
+    if any(r.get("tied_snapshots", "1") not in ("", "1") for r in rows):
+        lines += [
+            "",
+            "Where several snapshots tie in the primary metric (all at initial GRP 0, say), the one "
+            "with the best global GRP is described.",
+        ]
+    best_rows = best_limit_rows(rows)
     lines += [
         "",
         "## Initial GRP of the best agents",
+        "",
+        "Per strategy, the distance limit with the best initial GRP (thesis Figures 6.x):",
+        "",
+        f"![best limits]({_bars(best_rows, maps, 'initial_grp', 'initial GRP, best limit per strategy', folder, 'initial_grp_best_limit')})",
+        "",
+        "Every agent type:",
         "",
         f"![initial GRP]({_bars(rows, maps, 'initial_grp', 'initial GRP (best snapshot)', folder, 'initial_grp')})",
         "",

@@ -5,7 +5,9 @@
     OUT/RUN/config.json              the run's full configuration
     OUT/RUN/log.txt                  progress lines
     OUT/RUN/call-0007.npz            records of jitted call 7 and the policy snapshot after it
-    OUT/RUN/checkpoint.npz           the carry after the last finished call
+    OUT/RUN/checkpoint.npz           the carry after the last finished call (replay: filled part
+                                     only); removed once the run is finished
+    OUT/RUN/diverged.json            which seed went non-finite in which call (a stopped run)
     OUT/RUN/summary.json             final evaluation; its presence marks the run finished
 
 Every file is written to a temporary name and renamed, so a killed process leaves either
@@ -23,6 +25,8 @@ from pathlib import Path
 
 import jax
 import numpy as np
+
+from agents import replay
 
 
 def run_slug(agent: str, map_name: str) -> str:
@@ -63,7 +67,7 @@ def save_pytree(path: Path, tree, **extra) -> None:
     atomic_savez(path, **{f"leaf{i:05d}": _to_numpy(x) for i, x in enumerate(leaves)}, **extra)
 
 
-def load_pytree(path: Path, like):
+def load_pytree(path: Path, like, check_shapes: bool = True):
     """Leaves saved by ``save_pytree`` put back into the structure of ``like``; and the
     extra arrays. Raises ValueError when the file does not fit the structure."""
     with np.load(path) as data:
@@ -77,10 +81,26 @@ def load_pytree(path: Path, like):
         if isinstance(ref, jax.Array) and jax.dtypes.issubdtype(ref.dtype, jax.dtypes.prng_key):
             restored.append(jax.random.wrap_key_data(value, impl=jax.random.key_impl(ref)))
         else:
-            if value.shape != np.shape(ref):
+            if check_shapes and value.shape != np.shape(ref):
                 raise ValueError(f"{path} does not match this run's state")
             restored.append(jax.numpy.asarray(value, dtype=ref.dtype))
     return jax.tree.unflatten(treedef, restored), stored
+
+
+def save_checkpoint(path: Path, carry, **extra) -> None:
+    """The carry with every replay buffer cut to its filled part (``agents.replay.pack``):
+    a checkpoint grows with the transitions stored, not with the buffer's capacity."""
+    save_pytree(path, replay.pack(carry), **extra)
+
+
+def load_checkpoint(path: Path, like):
+    """The carry of ``save_checkpoint``, buffers padded back to the shapes of ``like``."""
+    packed, extra = load_pytree(path, replay.pack(like), check_shapes=False)
+    carry = replay.unpack(packed, like)
+    for got, ref in zip(jax.tree.leaves(carry), jax.tree.leaves(like), strict=True):
+        if np.shape(got) != np.shape(ref):
+            raise ValueError(f"{path} does not match this run's state")
+    return carry, extra
 
 
 def write_table(path: Path, rows: list[dict]) -> None:

@@ -15,6 +15,7 @@ import dataclasses
 import importlib.resources
 import itertools
 import json
+import os
 import sys
 import time
 import tomllib
@@ -25,14 +26,14 @@ import numpy as np
 
 from agents.dqn import DQNConfig
 from agents.ppo import PPOConfig
-from dsmc.esr import Run, RunConfig
+from dsmc.esr import Run, RunConfig, diverged, replay_memory
 from dsmc.stages import StageConfig
 from experiments import results
 from experiments.evaluate import final_evaluation
 from experiments.report import build_report
 from racetrack_jax import TrackError, load_track
 
-RUN_KEYS = {"episodes", "seeds", "snapshot_every", "random_start", "max_steps"}
+RUN_KEYS = {"episodes", "seeds", "snapshot_every", "random_start", "max_steps", "collision", "on_divergence"}
 STAGE_KEYS = {f.name for f in dataclasses.fields(StageConfig)}
 DQN_KEYS = {f.name for f in dataclasses.fields(DQNConfig)} - {"replay"}
 PPO_KEYS = {f.name for f in dataclasses.fields(PPOConfig)}
@@ -148,6 +149,10 @@ class Progress:
         self.tty = sys.stderr.isatty()
         self.start = time.perf_counter()
 
+    def log_line(self, line: str) -> None:
+        with open(self.log, "a") as f:
+            f.write(f"{time.strftime('%H:%M:%S')} {self.label}: {line}\n")
+
     def update(self, done: int, first_done: int, note: str) -> None:
         elapsed = time.perf_counter() - self.start
         rate = (done - first_done) / elapsed if elapsed > 0 and done > first_done else 0.0
@@ -168,17 +173,23 @@ def run_job(job: Job, out: Path, final_eval: str = "exact", label: str = "") -> 
     folder.mkdir(parents=True, exist_ok=True)
     config_path = folder / "config.json"
     wanted = {"agent": job.agent, **config_dict(job.config)}
-    if config_path.exists() and json.loads(config_path.read_text()) != wanted:
+    divergence = folder / "diverged.json"
+    if divergence.exists() and config_path.exists() and json.loads(config_path.read_text()) != wanted:
+        # the diverged run is of no use: a changed configuration starts the run afresh
+        for stale in [*folder.glob("call-*.npz"), folder / "checkpoint.npz", divergence]:
+            stale.unlink(missing_ok=True)
+    elif config_path.exists() and json.loads(config_path.read_text()) != wanted:
         raise SweepError(f"{folder} holds a run of a different configuration")
     results.atomic_write_json(config_path, wanted)
     run = Run(job.config)
     plan = run.plan()
     carry = run.init(jax.random.key(0))
-    done = 0
+    done, marked = 0, {}
     checkpoint = folder / "checkpoint.npz"
     if checkpoint.exists():
-        carry, extra = results.load_pytree(checkpoint, carry)
+        carry, extra = results.load_checkpoint(checkpoint, carry)
         done = int(extra["calls"])
+        marked = {int(s): int(c) for s, c in extra.get("marked", np.zeros((0, 2), np.int64))}
     progress = Progress(folder / "log.txt", label or job.slug, job.config.episodes)
     first = plan[done - 1]["end"] if done else 0
     started = time.perf_counter()
@@ -186,17 +197,42 @@ def run_job(job: Job, out: Path, final_eval: str = "exact", label: str = "") -> 
         carry, records, stage_records = run.call(carry, plan[i])
         arrays = {f"rec_{k}": np.asarray(v) for k, v in records.items()}
         arrays |= {f"stage_{k}": np.asarray(v) for k, v in stage_records.items()}
+        begin = plan[i - 1]["end"] if i else 0
+        for seed, what in diverged(records).items():
+            where = f"seed {seed} diverged in call {i} (episodes {begin}-{plan[i]['end']}): {what}"
+            if job.config.on_divergence == "stop":
+                results.atomic_write_json(
+                    divergence, {"seed": seed, "call": i, "episodes": [begin, plan[i]["end"]], "what": what}
+                )
+                progress.log_line(f"stopped: {where}")
+                raise SweepError(
+                    f"run {job.slug}: {where}; calls 0-{i - 1} are kept in {folder}. Change the "
+                    'configuration (a lower [dqn] lr, say) and run again, or set on_divergence = "mark"'
+                )
+            if seed not in marked:
+                marked[seed] = i
+                progress.log_line(f"marked: {where}")
         params = jax.tree.leaves(run.learner.policy(carry.learner).params)
         arrays |= {f"param{j:03d}": np.asarray(p) for j, p in enumerate(params)}
         results.atomic_savez(folder / f"call-{i:04d}.npz", **arrays)
-        results.save_pytree(checkpoint, carry, calls=np.int64(i + 1))
+        results.save_checkpoint(
+            checkpoint,
+            carry,
+            calls=np.int64(i + 1),
+            marked=np.array(sorted(marked.items()), np.int64).reshape(-1, 2),
+        )
         note = ""
         if "rec_e_orig" in arrays:
             note = f"E(J_O) {arrays['rec_e_orig'][-1].mean():.3f} psi {arrays['rec_psi'][-1].mean():.2f}"
+        if "rec_loss" in arrays:
+            note += f" loss {arrays['rec_loss'].mean():.3g} max|Q| {arrays['rec_q_abs_max'].max():.3g}"
         progress.update(plan[i]["end"], first, note)
-    summary = final_evaluation(run, job, folder, plan, carry, engine=final_eval)
+    summary = final_evaluation(
+        run, job, folder, plan, carry, engine=final_eval, diverged_seeds=sorted(marked)
+    )
     summary["train_seconds_this_process"] = time.perf_counter() - started
     results.atomic_write_json(summary_path, summary)
+    checkpoint.unlink(missing_ok=True)  # the summary and the call files hold everything kept
     return summary
 
 
@@ -257,11 +293,38 @@ def estimate(jobs: list[Job]) -> list[tuple[float, float]]:
     return costs
 
 
-def print_estimate(jobs: list[Job], costs: list[tuple[float, float]]) -> None:
-    print(f"{'agent':<44} {'map':<16} {'seeds':>5} {'episodes':>9} {'hours (low-high)':>17}")
-    for job, (low, high) in zip(jobs, costs, strict=True):
+def physical_memory() -> int:
+    """Bytes of memory of this machine."""
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def check_memory(jobs: list[Job], memory: list[float]) -> None:
+    """Refuse a grid with a run whose replay cannot fit this machine's memory: the buffers
+    and, at a checkpoint, a host copy of their filled part (twice the replay) must fit in
+    80% of it. Runs run one at a time, so the largest run counts."""
+    limit = 0.8 * physical_memory()
+    for job, need in zip(jobs, memory, strict=True):
+        if 2 * need > limit:
+            raise SweepError(
+                f"run {job.slug} needs {need / 2**30:.1f} GiB of replay memory ({job.config.seeds} seeds; twice "
+                f"that at a checkpoint), more than this machine's {limit / 2**30:.1f} GiB allow: set a smaller "
+                "[dqn] capacity (a FIFO ring) or fewer seeds"
+            )
+
+
+def print_estimate(jobs: list[Job], costs: list[tuple[float, float]], memory: list[float]) -> None:
+    print(
+        f"{'agent':<44} {'map':<16} {'seeds':>5} {'episodes':>9} {'replay GiB':>10} {'hours (low-high)':>17}"
+    )
+    for job, (low, high), need in zip(jobs, costs, memory, strict=True):
         hours = f"{low / 3600:.2f}-{high / 3600:.2f}"
-        print(f"{job.agent:<44} {job.map:<16} {job.config.seeds:>5} {job.config.episodes:>9} {hours:>17}")
+        print(
+            f"{job.agent:<44} {job.map:<16} {job.config.seeds:>5} {job.config.episodes:>9} "
+            f"{need / 2**30:>10.2f} {hours:>17}"
+        )
+    print(
+        f"replay memory of the largest run: {max(memory) / 2**30:.2f} GiB (machine: {physical_memory() / 2**30:.1f} GiB)"
+    )
     low, high = (sum(c[i] for c in costs) / 3600 for i in (0, 1))
     print(f"{len(jobs)} runs, estimated {low:.1f} to {high:.1f} hours in total on this machine")
     print("(low: episodes as short as when training starts; high: every episode lasts max_steps)")
@@ -331,14 +394,20 @@ def main(argv=None) -> int:
             "preset": args.preset,
             "jobs": {j.slug: {"agent": j.agent, **config_dict(j.config)} for j in jobs},
         }
+        memory = [replay_memory(j.config) for j in jobs]
         if args.dry_run:
-            print_estimate(jobs, estimate(jobs))
+            print_estimate(jobs, estimate(jobs), memory)
+        check_memory(jobs, memory)
+        if args.dry_run:
             return 0
         sweep_file = args.out / "sweep.json"
         if sweep_file.exists():
             stored = json.loads(sweep_file.read_text())
             for slug, job in grid["jobs"].items():
-                if slug in stored.get("jobs", {}) and stored["jobs"][slug] != job:
+                # a run never started, or stopped by divergence, takes the new config
+                folder = args.out / slug
+                replaceable = (folder / "diverged.json").exists() or not (folder / "config.json").exists()
+                if slug in stored.get("jobs", {}) and stored["jobs"][slug] != job and not replaceable:
                     raise SweepError(
                         f"{args.out} holds results of a different config for {slug}; use another --out"
                     )

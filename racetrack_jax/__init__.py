@@ -3,9 +3,11 @@
 from racetrack_jax.env import (
     ACCELERATIONS,
     BEYOND_BOUND,
+    COLLISION_RULES,
     CRASHED,
     GOAL_REACHED,
     N_ACTIONS,
+    NOOP_ACTION,
     OBS_SIZE,
     OUTCOME_NAMES,
     RUNNING,
@@ -13,15 +15,20 @@ from racetrack_jax.env import (
     EnvParams,
     EnvState,
     Racetrack,
+    dense_state_index,
+    is_terminal,
+    outcome_reward,
 )
 from racetrack_jax.track import Track, TrackError, load_track, shipped_maps
 
 __all__ = [
     "ACCELERATIONS",
     "BEYOND_BOUND",
+    "COLLISION_RULES",
     "CRASHED",
     "GOAL_REACHED",
     "N_ACTIONS",
+    "NOOP_ACTION",
     "OBS_SIZE",
     "OUTCOME_NAMES",
     "RUNNING",
@@ -29,6 +36,9 @@ __all__ = [
     "EnvParams",
     "EnvState",
     "Racetrack",
+    "dense_state_index",
+    "is_terminal",
+    "outcome_reward",
     "Track",
     "TrackError",
     "load_track",

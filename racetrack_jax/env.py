@@ -29,6 +29,35 @@ OUTCOME_NAMES = ("running", "goal", "crash", "step cap", "beyond bound")
 COLLISION_RULES = ("first-hit", "any-wall")
 
 
+def dense_state_index(pos, vel, width: int, speed: int):
+    """Index of (pos, vel) in a dense table over (cell, velocity) with |vel| <= speed on
+    each axis: (cell * side + vel_r + speed) * side + vel_c + speed, side = 2 speed + 1,
+    cell = ``Track.cell_index``. The outcome tables and the state spaces use it."""
+    side = 2 * speed + 1
+    cell = pos[..., 0] * width + pos[..., 1]
+    return (cell * side + vel[..., 0] + speed) * side + vel[..., 1] + speed
+
+
+def outcome_reward(outcome: jax.Array, params: EnvParams) -> jax.Array:
+    """float32 reward of the step that ended in ``outcome`` (section 2.4): goal 100, crash
+    -20, else the step reward; the step that hits the cap earns 0, and so does a move
+    beyond the speed bound (it stops the episode without a verdict)."""
+    return jnp.select(
+        [outcome == GOAL_REACHED, outcome == CRASHED, (outcome == STEP_CAP) | (outcome == BEYOND_BOUND)],
+        [params.goal_reward, params.crash_reward, 0.0],
+        params.step_reward,
+    ).astype(jnp.float32)
+
+
+def is_terminal(outcome: jax.Array, cap_terminal: bool = False) -> jax.Array:
+    """Whether the step reached a terminal state of the MDP (no bootstrap from the next
+    state): goal and crash, and a move beyond the speed bound (no next state to value).
+    The step cap ends the episode but not the MDP (time is not in the state), unless
+    ``cap_terminal``."""
+    ends = (outcome == GOAL_REACHED) | (outcome == CRASHED) | (outcome == BEYOND_BOUND)
+    return ends | (outcome == STEP_CAP) if cap_terminal else ends
+
+
 @struct.dataclass
 class EnvParams:
     """Per-run settings; every numeric field may be traced (vmapped over runs).
@@ -182,17 +211,24 @@ class Racetrack:
             )
 
     # --- step -------------------------------------------------------------------------
+    def next_state(self, pos, vel, action, noisy) -> tuple[jax.Array, jax.Array]:
+        """(pos, vel) after ``action`` (the no-op where ``noisy``), before the outcome is
+        decided: vel + acceleration, pos + the new vel. Replay rebuilds next states by it."""
+        action = jnp.where(noisy, NOOP_ACTION, action)
+        new_vel = vel + jnp.asarray(ACCELERATIONS)[action]
+        return pos + new_vel, new_vel
+
     def move_outcome(self, pos: jax.Array, vel: jax.Array, params: EnvParams) -> jax.Array:
         """Outcome (RUNNING / GOAL_REACHED / CRASHED / BEYOND_BOUND) of moving by ``vel``."""
         if not self._use_table:
             return self.trace_move(pos, vel, params)
         height, width = self.track.shape
-        speed, side = self._table_speed, 2 * self._table_speed + 1
+        speed = self._table_speed
         on_map = (pos[..., 0] >= 0) & (pos[..., 0] < height) & (pos[..., 1] >= 0) & (pos[..., 1] < width)
         in_range = jnp.all(jnp.abs(vel) <= speed, axis=-1)
-        cell = jnp.clip(pos[..., 0], 0, height - 1) * width + jnp.clip(pos[..., 1], 0, width - 1)
-        v = jnp.clip(vel + speed, 0, side - 1)
-        found = self._outcome_table(params.collision)[(cell * side + v[..., 0]) * side + v[..., 1]]
+        on_pos = jnp.clip(pos, 0, jnp.asarray([height - 1, width - 1]))
+        key = dense_state_index(on_pos, jnp.clip(vel, -speed, speed), width, speed)
+        found = self._outcome_table(params.collision)[key]
         # off the map, the move's first cell is already a wall (only a traced reset_to gets there)
         return jnp.where(in_range, jnp.where(on_map, found.astype(jnp.int32), CRASHED), BEYOND_BOUND)
 
@@ -253,18 +289,11 @@ class Racetrack:
     ) -> tuple[jax.Array, EnvState, jax.Array, jax.Array, dict[str, jax.Array]]:
         """``step`` with the noise event given: for exact analysis, and for batches that draw
         all their noise in one call (``sample_noise`` with a shape) instead of a key each."""
-        action = jnp.where(noisy, NOOP_ACTION, action)
-        vel = state.vel + jnp.asarray(ACCELERATIONS)[action]
-        pos = state.pos + vel
+        pos, vel = self.next_state(state.pos, state.vel, action, noisy)
         outcome = self.move_outcome(state.pos, vel, params)
         t = state.t + 1
         outcome = jnp.where((outcome == RUNNING) & (t >= params.max_steps), STEP_CAP, outcome)
-        reward = jnp.where(
-            outcome == GOAL_REACHED,
-            params.goal_reward,
-            jnp.where(outcome == CRASHED, params.crash_reward, params.step_reward),
-        )
-        reward = jnp.where(outcome == STEP_CAP, 0.0, reward)
+        reward = outcome_reward(outcome, params)
         live = ~state.done
         new_state = EnvState(
             pos=jnp.where(live[..., None], pos, state.pos),

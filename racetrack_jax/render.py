@@ -58,14 +58,23 @@ def draw_heatmap(
     values = np.asarray(values, dtype=float)
     if values.shape != track.shape:
         raise ValueError(f"values have shape {values.shape}, track is {track.shape}")
-    ax.imshow(_track_image(track), interpolation="nearest")
+    # walls dark; goal cells light grey crossed in black and start cells ringed in red, so
+    # that neither reads as a value of the colour scale
+    background = np.where(
+        (track.grid == WALL)[..., None], matplotlib.colors.to_rgb(_CELL_COLOURS[WALL]), 0.85
+    )
+    ax.imshow(background, interpolation="nearest")
     drivable = (track.grid == FREE) | (track.grid == START)
     shown = np.where(drivable, values, np.nan)
     image = ax.imshow(shown, interpolation="nearest", cmap=cmap, vmin=vmin, vmax=vmax)
+    size = max(4.0, 400.0 / max(track.shape))
+    rows, cols = np.nonzero(track.grid == GOAL)
+    ax.scatter(cols, rows, marker="x", s=size, c="black", linewidths=0.7, label="goal")
     rows, cols = np.nonzero(track.grid == START)
     ax.scatter(
-        cols, rows, marker="s", s=6, facecolors="none", edgecolors=_CELL_COLOURS[START], linewidths=0.8
+        cols, rows, marker="s", s=size, facecolors="none", edgecolors="red", linewidths=0.8, label="start"
     )
+    ax.legend(loc="upper right", fontsize="x-small", framealpha=0.8)
     ax.figure.colorbar(image, ax=ax, fraction=0.03, pad=0.02, label=label)
     if title:
         ax.set_title(title)

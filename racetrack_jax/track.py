@@ -78,6 +78,37 @@ class Track:
         """Non-terminal cells (free and start): racetrackgym's random-start cells."""
         return self.cells(FREE, START)
 
+    def cell_index(self, pos):
+        """Row-major cell index ``row * W + col`` of (row, col) positions [..., 2] (NumPy or
+        JAX): the one flat cell numbering of heatmaps, counts and per-cell tables."""
+        return pos[..., 0] * self.grid.shape[1] + pos[..., 1]
+
+    @cached_property
+    def goal_distance(self) -> np.ndarray:
+        """int32[H, W]: path length in cells (4-neighbour steps over non-wall cells) from
+        each cell to the nearest goal cell, by breadth-first search; -1 where no path or on
+        walls. ESR's frontier measure: how close pseudo initial states come to the goal."""
+        height, width = self.grid.shape
+        dist = np.full((height, width), -1, np.int32)
+        frontier = [tuple(c) for c in self.goal_cells.tolist()]
+        for r, c in frontier:
+            dist[r, c] = 0
+        while frontier:
+            nxt = []
+            for r, c in frontier:
+                for dr, dc in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+                    rr, cc = r + dr, c + dc
+                    if (
+                        0 <= rr < height
+                        and 0 <= cc < width
+                        and dist[rr, cc] < 0
+                        and self.grid[rr, cc] != WALL
+                    ):
+                        dist[rr, cc] = dist[r, c] + 1
+                        nxt.append((rr, cc))
+            frontier = nxt
+        return dist
+
     @cached_property
     def max_speed(self) -> tuple[int, int]:
         """Largest |velocity| per axis of any non-terminal state reachable from rest.

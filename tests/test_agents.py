@@ -103,7 +103,8 @@ def test_episodes_start_where_the_caller_says_and_priorities_steer_sampling(env)
     carry, records = run_blocks(trainer, carry, 3, 20)
     replay = jax.tree.map(lambda x: x[0], carry.learner.replay)
     size = int(replay.size)
-    data = jax.tree.map(lambda x: np.asarray(x)[:size], replay.data)
+    assert size < replay.capacity  # no wrap: slot order is time order
+    data = jax.tree.map(lambda x: np.asarray(x), rb.gather(replay, env, jnp.arange(size)))
     firsts = np.flatnonzero(np.r_[True, data.outcome[:-1] != 0])  # first transition of each episode
     starts_seen = {
         (tuple(p), tuple(v))
@@ -112,7 +113,8 @@ def test_episodes_start_where_the_caller_says_and_priorities_steer_sampling(env)
     assert starts_seen == {((6, 10), (0, 1)), ((9, 20), (-1, 0))}
     assert set(np.unique(records["region"])) == {0, 1}
     index, _ = rb.sample_proportional(replay, jax.random.key(0), 2000)
-    assert (np.asarray(data.region)[np.asarray(index)] == 0).all()  # region 1 has priority 0
+    episode_start = data.pos[firsts][np.searchsorted(firsts, np.asarray(index), side="right") - 1]
+    assert (episode_start == [6, 10]).all()  # region 1 has priority 0: never sampled
 
 
 def test_sum_tree_samples_proportionally_and_stays_exact():
@@ -123,13 +125,7 @@ def test_sum_tree_samples_proportionally_and_stays_exact():
     assert all(size % rb.FANOUT == 0 and size >= 1 for size in sizes[:-1])
     rng = np.random.default_rng(0)
     prio = rng.uniform(0.1, 5.0, n).astype(np.float32)
-    chunk = rb.Transition(
-        *(jnp.zeros((4, 2), jnp.int8),) * 2,
-        jnp.zeros(4, jnp.int32),
-        *(jnp.zeros((4, 2), jnp.int8),) * 2,
-        jnp.zeros(4, jnp.int32),
-        jnp.zeros(4, jnp.int32),
-    )
+    chunk = _chunk(jnp.zeros(4, jnp.int32))
     add = jax.jit(rb.replay_add)
     active = jnp.array([True, False, True, True])  # an idle step inside the chunk is skipped
     for p in prio.reshape(-1, 3):
@@ -161,23 +157,80 @@ def test_sum_tree_samples_proportionally_and_stays_exact():
     np.testing.assert_allclose(np.asarray(prob), leaves[np.asarray(index)] / leaves.sum(), rtol=1e-5)
 
 
-def test_replay_add_keeps_order_and_drops_beyond_capacity():
+def _chunk(action, pos=None):
+    """k transitions with the given actions (and positions), at rest, not noisy."""
+    k = action.shape[0]
+    pos = jnp.zeros((k, 2), jnp.int32) if pos is None else pos
+    zeros = jnp.zeros((k, 2), jnp.int32)
+    return rb.Transition(
+        pos=pos, vel=zeros, action=action, noisy=jnp.zeros(k, bool), next_pos=pos, next_vel=zeros,
+        outcome=jnp.zeros(k, jnp.int32), region=jnp.zeros(k, jnp.int32),
+    )  # fmt: skip
+
+
+def test_replay_ring_keeps_the_newest_transitions_in_order():
     replay = rb.replay_init(10)
-    chunk = lambda first: rb.Transition(
-        *(jnp.zeros((4, 2), jnp.int8),) * 2,
-        jnp.arange(first, first + 4, dtype=jnp.int32),
-        *(jnp.zeros((4, 2), jnp.int8),) * 2,
-        jnp.zeros(4, jnp.int32),
-        jnp.zeros(4, jnp.int32),
-    )
+    chunk = lambda first: _chunk(jnp.arange(first, first + 4, dtype=jnp.int32) % 9)
     ones = jnp.ones(4)
     replay = rb.replay_add(replay, chunk(0), ones, jnp.array([True, True, False, False]))
-    replay = rb.replay_add(replay, chunk(10), ones, jnp.ones(4, bool))
-    replay = rb.replay_add(replay, chunk(20), ones, jnp.ones(4, bool))
-    assert int(replay.size) == 10
-    np.testing.assert_array_equal(np.asarray(replay.data.action), [0, 1, 10, 11, 12, 13, 20, 21, 22, 23])
-    replay = rb.replay_add(replay, chunk(30), ones, jnp.ones(4, bool))  # full: dropped
-    assert int(replay.size) == 10 and int(replay.data.action[-1]) == 23
+    replay = rb.replay_add(replay, chunk(4), ones, jnp.ones(4, bool))
+    replay = rb.replay_add(replay, chunk(8), ones, jnp.ones(4, bool))
+    assert int(replay.size) == 10 and int(replay.cursor) == 0
+    np.testing.assert_array_equal(np.asarray(replay.data.action), [0, 1, 4, 5, 6, 7, 8, 0, 1, 2])
+    replay = rb.replay_add(replay, chunk(12), ones, jnp.array([True, False, True, True]))  # wraps
+    assert int(replay.size) == 10 and int(replay.cursor) == 3
+    written = [0, 1, 4, 5, 6, 7, 8, 0, 1, 2, 3, 5, 6]  # every action written, in order (12 -> 3 ...)
+    in_time_order = np.roll(np.asarray(replay.data.action), -int(replay.cursor))
+    np.testing.assert_array_equal(in_time_order, written[-10:])  # exactly the newest ten
+    assert int(rb.newest(replay, Racetrack(load_track("barto-small"))).action) == 6
+
+
+def test_prioritized_ring_samples_proportionally_after_wrapping():
+    n, rng = 1000, np.random.default_rng(3)
+    replay = rb.replay_init(n, prioritized=True)
+    add = jax.jit(rb.replay_add)
+    prio = np.zeros(n, np.float32)
+    written = 0
+    for _ in range(700):  # 2,800 writes: the ring wraps almost three times
+        p = rng.uniform(0.1, 4.0, 4).astype(np.float32)
+        replay = add(replay, _chunk(jnp.zeros(4, jnp.int32)), jnp.asarray(p), jnp.ones(4, bool))
+        prio[(written + np.arange(4)) % n] = p
+        written += 4
+    np.testing.assert_array_equal(np.asarray(rb.priorities(replay)), prio)  # overwritten slots: new values
+    assert float(replay.tree[-1][0]) == pytest.approx(prio.sum(), rel=1e-5)
+    index, _ = rb.sample_proportional(replay, jax.random.key(1), 200_000)
+    counts = np.bincount(np.asarray(index), minlength=n)
+    expected = 200_000 * prio / prio.sum()
+    chi2 = ((counts - expected) ** 2 / expected).sum()
+    assert chi2 < n + 5 * np.sqrt(2 * n)
+
+
+def test_replay_rebuilds_next_states_and_checkpoints_only_what_it_holds(env):
+    params = EnvParams(noise_prob=0.5)
+    learner = DQN(env, params, DQNConfig(batch_size=32, capacity=50_000, replay="td"), total_episodes=30)
+    trainer = Trainer(env, params, learner)
+    carry = trainer.init(jax.random.key(0), 2, default_starts(env, params))
+    carry, _ = run_blocks(trainer, carry, 1, 30)
+    replay = jax.tree.map(lambda x: x[0], carry.learner.replay)
+    size = int(replay.size)
+    item = rb.gather(replay, env, jnp.arange(size))
+    # each running transition's next state is where the next one starts
+    running = np.flatnonzero(np.asarray(item.outcome[:-1]) == 0)
+    np.testing.assert_array_equal(np.asarray(item.next_pos)[running], np.asarray(item.pos)[running + 1])
+    np.testing.assert_array_equal(np.asarray(item.next_vel)[running], np.asarray(item.vel)[running + 1])
+    assert np.asarray(item.noisy).mean() == pytest.approx(0.5, abs=0.1)
+    packed = rb.pack(carry)
+    kept = int(np.max(np.asarray(carry.learner.replay.size)))
+    assert packed.learner.replay.data.pos.shape == (2, kept, 2) and len(packed.learner.replay.tree) == 1
+    restored = rb.unpack(packed, carry)
+    tree_of = lambda c: c.learner.replay.tree
+    same = lambda c: c.replace(learner=c.learner.replace(replay=c.learner.replay.replace(tree=())))
+    jax.tree.map(np.testing.assert_array_equal, same(restored).learner, same(carry).learner)
+    np.testing.assert_array_equal(tree_of(restored)[0], tree_of(carry)[0])  # the leaves as they were
+    for got, want in zip(tree_of(restored)[1:], tree_of(carry)[1:], strict=True):  # inner sums rebuilt
+        np.testing.assert_allclose(got, want, rtol=1e-5)
+    assert learner.capacity == 30 * 100  # no more than the run can produce
+    assert DQN(env, params, DQNConfig(), total_episodes=100_000).capacity == 100_000 * 100  # every transition
 
 
 def test_rnd_novelty_falls_with_visits_and_stays_high_elsewhere(env):
@@ -201,6 +254,8 @@ def test_uniform_starts_and_config_errors(env):
         DQNConfig(replay="prioritised")
     with pytest.raises(ValueError, match="batch_size must be positive"):
         DQNConfig(batch_size=0)
+    with pytest.raises(ValueError, match="capacity must lie in"):
+        DQNConfig(capacity=100)  # below the batch size
     with pytest.raises(ValueError, match="need gae_lambda"):
         PPOConfig(gae_lambda=2.0)
 
@@ -225,3 +280,24 @@ def test_below_is_the_exact_high_word_of_the_product():
         got = np.asarray(sampling.below(jnp.asarray(bits.astype(np.uint32)), n))
         np.testing.assert_array_equal(got, (bits * n) >> 32)
         assert got.min() >= 0 and got.max() < n
+
+
+@pytest.mark.slow
+def test_learning_goes_on_after_a_small_buffer_wraps(env):
+    """A buffer far smaller than the run (the defect of a full buffer that dropped every
+    new transition): every transition is written, the newest slot holds the run's last
+    one, and the agent keeps learning from its newest experience."""
+    params = EnvParams(noise_prob=NOISE, random_start=True)
+    capacity = 4096
+    learner = DQN(env, params, DQNConfig(eps_decay=0.995, capacity=capacity), total_episodes=2000)
+    curves, carry, records = start_grp_curves(env, params, learner, 2, 2000, jax.random.key(0))
+    written = records["length"].sum(1)  # transitions per seed
+    assert (written > 5 * capacity).all()  # the ring wrapped several times
+    replay = carry.learner.replay
+    np.testing.assert_array_equal(np.asarray(replay.size), capacity)
+    np.testing.assert_array_equal(np.asarray(replay.cursor), written % capacity)  # none dropped
+    last = jax.vmap(lambda r: rb.newest(r, env))(replay)
+    np.testing.assert_array_equal(np.asarray(last.outcome), records["outcome"][:, -1])  # the last step
+    # learning goes on after the first wrap (by episode ~300): late greedy policies beat early ones
+    assert (curves[:, -5:].max(1) > curves[:, 3:6].max(1)).all(), curves
+    assert curves.max() >= 0.8, curves

@@ -90,7 +90,7 @@ def test_optimal_dominates_and_its_policy_attains_the_optimal_return():
     params = EnvParams(noise_prob=0.1)
     best = dsmc.optimal(env, params)
     fixed = dsmc.exact(env, params, _fixed_policy)
-    own = dsmc.exact(env, params, best.policy)
+    own = dsmc.exact(env, params, best.return_policy)
     assert (np.asarray(best.grp) >= np.asarray(fixed.grp) - 1e-5).all()
     assert (np.asarray(best.grp) >= np.asarray(own.grp) - 1e-5).all()
     np.testing.assert_allclose(own.ret, best.ret, atol=1e-3)
@@ -98,10 +98,27 @@ def test_optimal_dominates_and_its_policy_attains_the_optimal_return():
     assert float(own.grp_at(pos, vel).min()) > 0.95
 
 
+@pytest.mark.parametrize("name, noise", [("maze", 0.25), ("river-deadend", 0.5), ("hansen-bigger", 0.25)])
+def test_grp_policy_attains_the_maximum_grp(name, noise):
+    env = Racetrack(load_track(name))
+    params = EnvParams(noise_prob=noise)
+    best = dsmc.optimal(env, params)
+    pos, vel = dsmc.start_states(env)
+    attained = dsmc.exact(env, params, best.grp_policy)
+    np.testing.assert_allclose(attained.grp_at(pos, vel), best.grp_at(pos, vel), atol=1e-3)
+    np.testing.assert_allclose(attained.grp, best.grp, atol=1e-3)  # from every reachable state
+    # the stationary return policy falls short of it from the start line on these maps
+    stationary = dsmc.exact(env, params, best.return_policy)
+    assert float(stationary.grp_at(pos, vel).mean()) < float(best.grp_at(pos, vel).mean()) - 0.01
+    if name == "maze":  # the statistical engine runs the time-indexed plan too
+        stats = dsmc.evaluate(env, params, best.grp_policy, pos, vel, jax.random.key(0), runs=3000)
+        assert abs(float(stats.grp.mean()) - float(best.grp_at(pos, vel).mean())) < 0.02
+
+
 def test_evaluate_agrees_with_exact_within_eps():
     env = Racetrack(load_track("maze"))
     params = EnvParams(noise_prob=0.25)
-    policy = dsmc.optimal(env, params).policy
+    policy = dsmc.optimal(env, params).return_policy
     pos, vel = dsmc.free_states(env)
     eps, kappa = 0.1, 0.05
     result = dsmc.evaluate(env, params, policy, pos, vel, jax.random.key(0), eps=eps, kappa=kappa)
@@ -171,7 +188,7 @@ def test_racetrackgym_agrees_with_exact():
 
     env = Racetrack(load_track("barto-small"))
     params = EnvParams(noise_prob=0.3)
-    policy = dsmc.optimal(env, params).policy
+    policy = dsmc.optimal(env, params).return_policy
     truth = dsmc.exact(env, params, policy)
     space = state_space(env)
     lookup = space.action_dict(policy.actions)

@@ -177,16 +177,20 @@ def test_crash_selection_matches_numpy_reference(space, limit):
         assert [int(cells[s]) for s in got] == [int(cells[s]) for s in want]
 
 
-@pytest.mark.parametrize("limit", ["single", "regions2"])
-def test_random_selection_matches_numpy_reference_in_distribution(space, limit):
+@pytest.mark.parametrize(
+    "limit, candidates", [("single", "set"), ("regions2", "set"), ("single", "multiset")]
+)
+def test_random_selection_matches_numpy_reference_in_distribution(space, limit, candidates):
     states, _ = _stream(space, 300, 2)
     cells, feats, width, shape = _tables(space)
     budget, trials = 20, 1500
     rng = np.random.default_rng(5)
     ref_hits = np.zeros(shape[0] * shape[1])
     for _ in range(trials):
-        candidates = [int(s) for s in states if rng.random() < 0.5]  # selectCandidate
-        order = list(rng.permutation(candidates))
+        entries = [int(s) for s in states if rng.random() < 0.5]  # selectCandidate
+        if candidates == "set":  # C as a set: each state once, however often it was added
+            entries = sorted(set(entries))
+        order = list(rng.permutation(entries))
         kept = [s for s in order if rng.random() < 0.5]  # the walk's coin, once per candidate
         for s in np_select_sorted(kept, cells, feats, limit, budget, width):
             ref_hits[cells[s]] += 1
@@ -198,7 +202,7 @@ def test_random_selection_matches_numpy_reference_in_distribution(space, limit):
         keep = jax.random.uniform(k1, (len(states),)) < 0.5
         count = jnp.zeros(space[1].size, jnp.int32).at[jnp.asarray(states)].add(keep.astype(jnp.int32))
         return select_states(
-            random_scores(count, k2), jnp.asarray(cells), jnp.asarray(feats), limit, budget, shape
+            random_scores(count, k2, candidates), jnp.asarray(cells), jnp.asarray(feats), limit, budget, shape
         )
 
     for key in jax.random.split(jax.random.key(9), trials):
@@ -206,4 +210,4 @@ def test_random_selection_matches_numpy_reference_in_distribution(space, limit):
         np.add.at(ours_hits, cells[picked[picked >= 0]], 1)
     assert ours_hits.sum() == ref_hits.sum() == budget * trials
     tv = 0.5 * np.abs(ours_hits / ours_hits.sum() - ref_hits / ref_hits.sum()).sum()
-    assert tv < 0.06, tv  # sampling noise ~0.035 here; ignoring multiplicities gives ~0.1
+    assert tv < 0.06, tv  # sampling noise ~0.035 here; the other reading of C gives ~0.1

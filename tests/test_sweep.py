@@ -1,4 +1,5 @@
 import csv
+import dataclasses
 import os
 import re
 import signal
@@ -7,6 +8,8 @@ import sys
 import time
 from pathlib import Path
 
+import jax
+import numpy as np
 import pytest
 
 from experiments import sweep
@@ -120,6 +123,7 @@ def test_out_holding_a_different_config_is_refused(tmp_path):
     sweep.results.atomic_write_json(
         out / "sweep.json", {"preset": "x", "jobs": {first[0].slug: {"agent": "other"}}}
     )
+    sweep.results.atomic_write_json(out / first[0].slug / "config.json", {"agent": "other"})  # it ran
     result = _sweep("--preset", str(TINY), "--out", str(out), timeout=120)
     assert result.returncode == 2 and "holds results of a different config" in result.stderr
 
@@ -156,3 +160,73 @@ def test_dry_run_prints_the_grid_and_a_measured_estimate(tmp_path):
     low, high = map(float, re.search(r"estimated ([\d.]+) to ([\d.]+) hours", result.stdout).groups())
     assert 0 <= low <= high
     assert not (tmp_path / "o").exists()  # a dry run writes nothing
+
+
+def _divergent_preset(tmp_path, lr="1.0e12", extra=""):
+    text = TINY.read_text().replace("capacity = 65536", f"capacity = 65536\nlr = {lr}")
+    text = text.replace("random_start = false", f"random_start = false\n{extra}")
+    path = tmp_path / "diverge.toml"
+    path.write_text(text)
+    return path
+
+
+def test_a_diverged_run_stops_with_a_clear_error_and_keeps_its_calls(tmp_path):
+    out = tmp_path / "out"
+    result = _sweep("--preset", str(_divergent_preset(tmp_path)), "--out", str(out), "--no-report")
+    assert result.returncode == 2, result.stderr[-2000:]
+    line = result.stderr.strip().splitlines()[-1]
+    assert re.match(
+        r"error: run DQN__barto-small: seed \d diverged in call (\d+) \(episodes \d+-\d+\)", line
+    ), line
+    assert "non-finite network parameters" in line and "Traceback" not in result.stderr
+    call = int(re.search(r"in call (\d+)", line).group(1))
+    run = out / "DQN__barto-small"
+    kept = sorted(p.name for p in run.glob("call-*.npz"))
+    assert kept == [f"call-{i:04d}.npz" for i in range(call)]  # the finished calls, none after
+    assert (run / "diverged.json").exists() and not (run / "summary.json").exists()
+    assert not (out / "results.csv").exists()  # no row of zeros
+    # a changed configuration restarts the stopped run and finishes
+    fixed = _divergent_preset(tmp_path, lr="8.0e-4")
+    again = _sweep("--preset", str(fixed), "--out", str(out), "--no-report")
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert {r["agent"] for r in _rows(out / "results.csv")} == {"DQN", "EIDP-G crash single"}
+    assert not list(out.glob("*/checkpoint.npz"))  # a finished run leaves no checkpoint behind
+
+
+def test_mark_masks_diverged_seeds_out_of_the_best_snapshot(tmp_path, monkeypatch):
+    """With on_divergence = "mark" a diverged seed trains on, is logged, and its snapshots
+    are never chosen; the results row names it."""
+    preset = _divergent_preset(tmp_path, lr="8.0e-4", extra='on_divergence = "mark"')
+    job = sweep.build_jobs(sweep.load_preset(str(preset)), episodes=200)[0]
+    calls = []
+
+    def seed0_diverges_from_call_1(records):
+        calls.append(1)
+        return {0: "non-finite network parameters (test)"} if len(calls) >= 2 else {}
+
+    monkeypatch.setattr(sweep, "diverged", seed0_diverges_from_call_1)
+    summary = sweep.run_job(job, tmp_path / "out")
+    assert summary["row"]["diverged_seeds"] == "0" and summary["row"]["best_seed"] == 1
+    assert summary["diverged_seeds"] == [0] and list(summary["best_by_seed"]) == ["1"]
+    log = (tmp_path / "out" / job.slug / "log.txt").read_text()
+    assert "marked: seed 0 diverged in call 1" in log
+
+
+def test_train_marks_or_stops_on_divergence():
+    from dsmc.esr import DivergenceError, RunConfig, train
+    from dsmc.stages import StageConfig
+
+    config = RunConfig(
+        map="barto-small", episodes=200, seeds=2, snapshot_every=100, stage=StageConfig(L=100),
+        dqn=sweep.DQNConfig(lr=1e12, batch_size=64), on_divergence="mark",
+    )  # fmt: skip
+    _, records = train(config, jax.random.key(0))
+    assert records["diverged_seeds"] == [0, 1]
+    assert records["discounted_return"].shape == (2, 200)  # marked seeds train to the end
+    assert not records["calls"][-1]["params_finite"].any() and records["calls"][0]["loss"].shape == (2,)
+    with pytest.raises(DivergenceError, match=r"seed 0 diverged in episodes 0-100: non-finite network"):
+        train(dataclasses.replace(config, on_divergence="stop"), jax.random.key(0))
+    normal = dataclasses.replace(config, dqn=sweep.DQNConfig(batch_size=64), on_divergence="stop")
+    _, records = train(normal, jax.random.key(0))
+    assert records["diverged_seeds"] == [] and all(c["params_finite"].all() for c in records["calls"])
+    assert all(np.isfinite(c["loss"]).all() and (c["q_abs_max"] > 0).all() for c in records["calls"])
