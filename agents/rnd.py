@@ -11,7 +11,7 @@ import optax
 from flax import struct
 
 from agents.networks import MLP, input_scale
-from racetrack_jax import Racetrack
+from racetrack_jax import OBS_SIZE, Racetrack
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,7 +36,7 @@ class RND:
 
     def init(self, key: jax.Array) -> RNDState:
         k_target, k_predictor = jax.random.split(key)
-        dummy = jnp.zeros((1, 15))
+        dummy = jnp.zeros((1, OBS_SIZE))
         predictor = self.network.init(k_predictor, dummy)
         return RNDState(
             target_params=self.network.init(k_target, dummy),

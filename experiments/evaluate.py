@@ -133,7 +133,14 @@ def final_evaluation(
         considered=considered.reshape(height, width).astype(float),
         pseudo_count=pseudo_count[best["seed"]].reshape(height, width),
     )
-    results.atomic_savez(folder / "curves.npz", **{k: np.asarray(v) for k, v in curves.items() if v})
+    # the initial-GRP learning curve: the exact GRP from the original start states of every
+    # snapshot, per seed (NaN for a diverged seed)
+    episodes = sorted({r["episode"] for r in scores})
+    snapshot_grp = np.full((len(episodes), cfg.seeds), np.nan)
+    for r in scores:
+        snapshot_grp[episodes.index(r["episode"]), r["seed"]] = r["grp"]
+    curves["snapshot_episode"], curves["snapshot_initial_grp"] = episodes, snapshot_grp
+    results.atomic_savez(folder / "curves.npz", **{k: np.asarray(v) for k, v in curves.items() if len(v)})
     stage = cfg.stage
     row = {
         "agent": job.agent,

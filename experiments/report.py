@@ -72,7 +72,7 @@ def best_limit_rows(rows: list[dict]) -> list[dict]:
 
 
 def _curves(out: Path, rows, map_name, folder):
-    fig, axes = plt.subplots(1, 5, figsize=(25, 3.4))
+    fig, axes = plt.subplots(1, 6, figsize=(30, 3.4))
     for row in rows:
         if row["map"] != map_name:
             continue
@@ -100,6 +100,16 @@ def _curves(out: Path, rows, map_name, folder):
                     color=line[0].get_color(),
                     label=f"{row['agent']} median",
                 )
+            if "snapshot_initial_grp" in c:
+                grp = c["snapshot_initial_grp"]
+                line = axes[5].plot(c["snapshot_episode"], np.nanmean(grp, -1), label=f"{row['agent']} mean")
+                axes[5].plot(
+                    c["snapshot_episode"],
+                    np.nanmax(grp, -1),
+                    ":",
+                    color=line[0].get_color(),
+                    label=f"{row['agent']} best seed",
+                )
             if "loss" in c:
                 line = axes[4].semilogy(c["call_episode"], c["loss"].mean(-1), label=f"{row['agent']} loss")
                 axes[4].semilogy(
@@ -115,6 +125,7 @@ def _curves(out: Path, rows, map_name, folder):
         "share of pseudo starts",
         "pseudo states' goal distance",
         "mean loss and max |Q| per call",
+        "exact initial GRP of the snapshots",
     )
     for ax, title in zip(axes, titles, strict=True):
         ax.set_title(title)

@@ -100,7 +100,11 @@ def build_jobs(
         map_list = []
         for item in maps:
             name, _, noise = item.partition(":")
-            map_list.append((name, float(noise) if noise else known_noise.get(name, 0.25)))
+            try:
+                value = float(noise) if noise else known_noise.get(name, 0.25)
+            except ValueError:
+                raise SweepError(f"--maps {item}: noise {noise!r} is not a number in [0, 1]") from None
+            map_list.append((name, value))
     for name, _ in map_list:
         try:
             load_track(name)
@@ -133,6 +137,13 @@ def build_jobs(
                     jobs.append(Job(agent=agent["name"], map=map_name, config=config))
             except (TypeError, ValueError) as err:
                 raise SweepError(f"agent {agent['name']!r}: {err}") from err
+    folders: dict[str, str] = {}
+    for job in jobs:  # folder names must tell agents apart ("DQN a" and "DQN_a" would share one)
+        other = folders.setdefault(job.slug, job.agent)
+        if other != job.agent:
+            raise SweepError(
+                f"agents {other!r} and {job.agent!r} map to the same folder {job.slug!r}: rename one"
+            )
     return jobs
 
 
@@ -140,9 +151,15 @@ def config_dict(config: RunConfig) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(config)))
 
 
+def job_record(job: Job) -> dict:
+    """What identifies a run: its agent, configuration and the content of its track."""
+    return {"agent": job.agent, **config_dict(job.config), "track_sha1": load_track(job.config.map).digest}
+
+
 # --- progress -------------------------------------------------------------------------------
 class Progress:
-    """One line per finished call on a terminal (quiet otherwise); always the run's log."""
+    """A live line per run on a terminal; off a terminal (nohup, a pipe) one plain line per
+    finished call and per phase; always the run's log."""
 
     def __init__(self, log: Path, label: str, total: int):
         self.log, self.label, self.total = log, label, total
@@ -150,8 +167,11 @@ class Progress:
         self.start = time.perf_counter()
 
     def log_line(self, line: str) -> None:
+        """A phase or event: into the log, and onto the terminal on its own line."""
         with open(self.log, "a") as f:
             f.write(f"{time.strftime('%H:%M:%S')} {self.label}: {line}\n")
+        clear = "\r\033[K" if self.tty else ""
+        print(f"{clear}{self.label}: {line}", file=sys.stderr, flush=True)
 
     def update(self, done: int, first_done: int, note: str) -> None:
         elapsed = time.perf_counter() - self.start
@@ -162,6 +182,8 @@ class Progress:
             f.write(f"{time.strftime('%H:%M:%S')} {line}\n")
         if self.tty:
             print(f"\r\033[K{line}", end="" if done < self.total else "\n", file=sys.stderr, flush=True)
+        else:
+            print(f"{time.strftime('%H:%M:%S')} {line}", file=sys.stderr, flush=True)
 
 
 # --- one run ---------------------------------------------------------------------------------
@@ -172,13 +194,18 @@ def run_job(job: Job, out: Path, final_eval: str = "exact", label: str = "") -> 
         return json.loads(summary_path.read_text())
     folder.mkdir(parents=True, exist_ok=True)
     config_path = folder / "config.json"
-    wanted = {"agent": job.agent, **config_dict(job.config)}
+    wanted = job_record(job)
     divergence = folder / "diverged.json"
     if divergence.exists() and config_path.exists() and json.loads(config_path.read_text()) != wanted:
         # the diverged run is of no use: a changed configuration starts the run afresh
         for stale in [*folder.glob("call-*.npz"), folder / "checkpoint.npz", divergence]:
             stale.unlink(missing_ok=True)
-    elif config_path.exists() and json.loads(config_path.read_text()) != wanted:
+    elif config_path.exists() and (stored := json.loads(config_path.read_text())) != wanted:
+        if {**stored, "track_sha1": None} == {**wanted, "track_sha1": None}:
+            raise SweepError(
+                f"the track {job.config.map!r} changed since the run in {folder} started (content "
+                f"{stored.get('track_sha1')} -> {wanted['track_sha1']}); restore it, or use another --out"
+            )
         raise SweepError(f"{folder} holds a run of a different configuration")
     results.atomic_write_json(config_path, wanted)
     run = Run(job.config)
@@ -193,6 +220,7 @@ def run_job(job: Job, out: Path, final_eval: str = "exact", label: str = "") -> 
     progress = Progress(folder / "log.txt", label or job.slug, job.config.episodes)
     first = plan[done - 1]["end"] if done else 0
     started = time.perf_counter()
+    progress.log_line(f"training from episode {first}" if done else "training")
     for i in range(done, len(plan)):
         carry, records, stage_records = run.call(carry, plan[i])
         arrays = {f"rec_{k}": np.asarray(v) for k, v in records.items()}
@@ -224,12 +252,20 @@ def run_job(job: Job, out: Path, final_eval: str = "exact", label: str = "") -> 
         note = ""
         if "rec_e_orig" in arrays:
             note = f"E(J_O) {arrays['rec_e_orig'][-1].mean():.3f} psi {arrays['rec_psi'][-1].mean():.2f}"
+        if np.isfinite(arrays.get("stage_frontier_pseudo", np.nan)).any():  # min / 10th pct / median
+            low, p10, median = np.nanmin(arrays["stage_frontier_pseudo"], 0)
+            note += f" pseudo frontier {low:.0f}/{p10:.0f}/{median:.0f}"
         if "rec_loss" in arrays:
             note += f" loss {arrays['rec_loss'].mean():.3g} max|Q| {arrays['rec_q_abs_max'].max():.3g}"
         progress.update(plan[i]["end"], first, note)
+    progress.log_line(
+        f"final evaluation ({final_eval}) of {sum(1 for s in plan if not s.get('point'))} snapshots x {job.config.seeds} seeds"
+    )
     summary = final_evaluation(
         run, job, folder, plan, carry, engine=final_eval, diverged_seeds=sorted(marked)
     )
+    row = summary["row"]
+    progress.log_line(f"done: initial GRP {row['initial_grp']:.3f}, global GRP {row['global_grp']:.3f}")
     summary["train_seconds_this_process"] = time.perf_counter() - started
     results.atomic_write_json(summary_path, summary)
     checkpoint.unlink(missing_ok=True)  # the summary and the call files hold everything kept
@@ -380,6 +416,19 @@ def parse_args(argv):
     return args
 
 
+def check_out(out: Path) -> None:
+    """The results folder must be a folder this process can write."""
+    if out.exists() and not out.is_dir():
+        raise SweepError(f"--out {out} is a file, not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as err:
+        raise SweepError(f"--out {out} cannot be written: {err.strerror}") from None
+
+
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     try:
@@ -392,14 +441,14 @@ def main(argv=None) -> int:
             ]
         grid = {
             "preset": args.preset,
-            "jobs": {j.slug: {"agent": j.agent, **config_dict(j.config)} for j in jobs},
+            "jobs": {j.slug: job_record(j) for j in jobs},
         }
         memory = [replay_memory(j.config) for j in jobs]
-        if args.dry_run:
-            print_estimate(jobs, estimate(jobs), memory)
         check_memory(jobs, memory)
         if args.dry_run:
+            print_estimate(jobs, estimate(jobs), memory)
             return 0
+        check_out(args.out)
         sweep_file = args.out / "sweep.json"
         if sweep_file.exists():
             stored = json.loads(sweep_file.read_text())
@@ -407,7 +456,9 @@ def main(argv=None) -> int:
                 # a run never started, or stopped by divergence, takes the new config
                 folder = args.out / slug
                 replaceable = (folder / "diverged.json").exists() or not (folder / "config.json").exists()
-                if slug in stored.get("jobs", {}) and stored["jobs"][slug] != job and not replaceable:
+                # a changed track is named by run_job, with both contents
+                same = lambda a, b: {**a, "track_sha1": None} == {**b, "track_sha1": None}
+                if slug in stored.get("jobs", {}) and not same(stored["jobs"][slug], job) and not replaceable:
                     raise SweepError(
                         f"{args.out} holds results of a different config for {slug}; use another --out"
                     )
@@ -423,6 +474,9 @@ def main(argv=None) -> int:
     except SweepError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("\nstopped: run the same command again to resume from the last finished call", file=sys.stderr)
+        return 130
     if not args.no_report:
         path = build_report(args.out)
         print(f"report: {path}")

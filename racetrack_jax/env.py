@@ -200,10 +200,17 @@ class Racetrack:
         pos, vel = np.asarray(pos), np.asarray(vel)
         if pos.shape[-1:] != (2,) or vel.shape[-1:] != (2,):
             raise ValueError(f"pos and vel must have a trailing axis of 2, got {pos.shape} and {vel.shape}")
+        for name, value in (("pos", pos), ("vel", vel)):
+            if not (np.issubdtype(value.dtype, np.integer) or np.array_equal(value, np.round(value))):
+                raise ValueError(f"{name} must hold whole numbers (cells), got {value.ravel().tolist()[:4]}")
         height, width = self.track.shape
         off = (pos[..., 0] < 0) | (pos[..., 0] >= height) | (pos[..., 1] < 0) | (pos[..., 1] >= width)
         if off.any():
             raise ValueError(f"start position off the {height}x{width} map: {pos[off][0].tolist()}")
+        code = self.track.grid[pos[..., 0].astype(int), pos[..., 1].astype(int)]
+        for bad, what in ((WALL, "a wall"), (GOAL, "a goal")):
+            if (code == bad).any():
+                raise ValueError(f"start position on {what} cell: {pos[code == bad][0].tolist()}")
         if self._bounded and np.abs(vel).max(initial=0) > self.max_speed:
             raise ValueError(
                 f"start velocity {np.abs(vel).max()} exceeds the speed bound {self.max_speed} "

@@ -167,7 +167,15 @@ def resolve_track_path(name_or_path: str | Path) -> Path:
 def load_track(name_or_path: str | Path, *, surround_with_walls: bool = False) -> Track:
     """Parse a ``.track`` file, by path or by racetrackgym map name, into a ``Track``."""
     path = resolve_track_path(name_or_path)
-    grid = parse_track_text(path.read_text(), source=str(path))
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise TrackError(f"{path}: not a text track file (byte {err.start} is not UTF-8)") from err
+    except OSError as err:
+        raise TrackError(f"{path}: cannot be read: {err.strerror}") from err
+    if "\x00" in text:
+        raise TrackError(f"{path}: not a text track file (it holds NUL bytes)")
+    grid = parse_track_text(text, source=str(path))
     if surround_with_walls:
         grid = np.pad(grid, 1, constant_values=WALL)
     return Track(name=path.stem, grid=grid, features=compute_features(grid))

@@ -1,3 +1,5 @@
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -301,3 +303,22 @@ def test_learning_goes_on_after_a_small_buffer_wraps(env):
     # learning goes on after the first wrap (by episode ~300): late greedy policies beat early ones
     assert (curves[:, -5:].max(1) > curves[:, 3:6].max(1)).all(), curves
     assert curves.max() >= 0.8, curves
+
+
+def test_dqnpr_sets_a_priority_once_unless_per_refresh(env):
+    """Algorithm 3 stores each transition with its TD priority once (lines 7-8); Schaul et
+    al.'s refresh of the sampled transitions after each update is an option."""
+    params = EnvParams(noise_prob=NOISE, random_start=True)
+    config = DQNConfig(batch_size=32, capacity=20_000, replay="td")
+    learner = DQN(env, params, config, total_episodes=60)
+    trainer = Trainer(env, params, learner)
+    carry = trainer.init(jax.random.key(2), 1, default_starts(env, params))
+    carry, _ = run_blocks(trainer, carry, 1, 30)
+    state = jax.tree.map(lambda x: x[0], carry.learner)
+    before = np.asarray(rb.priorities(state.replay))
+    for per_refresh, changed in ((False, 0), (True, 1)):
+        refresh = DQN(env, params, dataclasses.replace(config, per_refresh=per_refresh), total_episodes=60)
+        after = refresh.update(state, jax.random.key(5), jnp.bool_(True))
+        assert int(after.updates) == int(state.updates) + 1  # the gradient step was taken
+        moved = (np.asarray(rb.priorities(after.replay)) != before).sum()
+        assert (moved > 0) == bool(changed), moved  # refreshed: the sampled transitions' priorities

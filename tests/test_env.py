@@ -141,6 +141,15 @@ def test_reset_to_rejects_states_beyond_the_bound_and_step_flags_them():
         env.reset_to([27, 29], [0, 8])
     with pytest.raises(ValueError, match="off the 29x30 map"):
         env.reset_to([29, 0], [0, 0])
+    wall = env.track.cells(3)[0].tolist()
+    goal = env.track.goal_cells[0].tolist()
+    with pytest.raises(ValueError, match=rf"start position on a wall cell: \[{wall[0]}, {wall[1]}\]"):
+        env.reset_to(wall, [0, 0])
+    with pytest.raises(ValueError, match="start position on a goal cell"):
+        env.reset_to(goal, [0, 0])
+    with pytest.raises(ValueError, match="pos must hold whole numbers"):
+        env.reset_to([27.5, 29.0], [0, 0])
+    env.reset_to(np.array([27.0, 29.0]), [0, 0])  # whole numbers as floats are cells
     # a state that only a traced reset_to could produce is flagged, never silently stepped
     _, state = jax.jit(env.reset_to)(jnp.array([6, 1]), jnp.array([0, 9]))
     _, _, _, done, info = env.step(jax.random.key(0), state, 4, EnvParams())
@@ -150,7 +159,7 @@ def test_reset_to_rejects_states_beyond_the_bound_and_step_flags_them():
 def test_jit_vmap_over_params():
     env = Racetrack(load_track("barto-small"))
     params = jax.vmap(lambda p: EnvParams(noise_prob=p))(jnp.array([0.0, 1.0]))
-    _, state = env.reset_to(jnp.array([[11, 5], [11, 5]]), jnp.zeros((2, 2), jnp.int32))
+    _, state = env.reset_to(jnp.array([[6, 1], [6, 1]]), jnp.zeros((2, 2), jnp.int32))
     step = jax.jit(jax.vmap(env.step, in_axes=(None, 0, None, 0)))
     _, new, _, _, _ = step(jax.random.key(0), state, 3, params)
     assert new.vel.tolist() == [[-1, 0], [0, 0]]

@@ -57,6 +57,37 @@ def test_presets_expand_to_the_thesis_grids():
         "epr",
     }
     assert {j.slug for j in g}.__len__() == len(g)
+    (five_one,) = [j for j in sweep.build_jobs(sweep.load_preset("section-5-1")) if j.agent == "EID-G"]
+    assert five_one.map == "river-deadend" and five_one.config.stage.method == "eid"
+    assert not five_one.config.random_start and five_one.config.noise == 0.5
+    hansen = sweep.build_jobs(sweep.load_preset("hansen"))
+    assert {j.config.stage.method for j in hansen} == {"none", "eidp", "eprp"}
+    assert {j.config.stage.limit for j in hansen if j.config.stage.restarts} == {"regions2"}
+
+
+def test_collision_rule_is_a_run_option(tmp_path):
+    preset = tmp_path / "anywall.toml"
+    preset.write_text(
+        TINY.read_text().replace("random_start = false", 'random_start = false\ncollision = "any-wall"')
+    )
+    jobs = sweep.build_jobs(sweep.load_preset(str(preset)))
+    assert {j.config.collision for j in jobs} == {"any-wall"}
+    assert sweep.Run(jobs[0].config).env_params.collision == "any-wall"
+    preset.write_text(preset.read_text().replace('"any-wall"', '"sideways"'))
+    with pytest.raises(sweep.SweepError, match="collision must be one of"):
+        sweep.build_jobs(sweep.load_preset(str(preset)))
+
+
+def test_a_grid_that_cannot_fit_in_memory_is_refused_before_it_starts(tmp_path):
+    preset = tmp_path / "huge.toml"
+    text = TINY.read_text().replace("episodes = 400", "episodes = 100000").replace("capacity = 65536\n", "")
+    preset.write_text(text.replace("seeds = 2", "seeds = 4000"))
+    result = _sweep("--preset", str(preset), "--out", str(tmp_path / "o"), timeout=120)
+    assert result.returncode == 2, result.stderr[-2000:]
+    assert re.search(
+        r"error: run DQN__barto-small needs [\d.]+ GiB of replay memory \(4000 seeds", result.stderr
+    )
+    assert not (tmp_path / "o" / "results.csv").exists() and not list((tmp_path / "o").glob("*/config.json"))
 
 
 def test_sweep_resumes_after_sigkill_with_the_same_table(tmp_path):
@@ -90,6 +121,7 @@ def test_sweep_resumes_after_sigkill_with_the_same_table(tmp_path):
     assert report.returncode == 0, report.stderr
     text = (killed / "report.md").read_text()
     assert "figures/initial_grp.png" in text and (killed / "figures" / "initial_grp.pdf").exists()
+    assert "figures/initial_grp_best_limit.png" in text  # one bar per strategy, its best limit
 
 
 @pytest.mark.parametrize(
@@ -99,6 +131,7 @@ def test_sweep_resumes_after_sigkill_with_the_same_table(tmp_path):
         (["--preset", str(TINY), "--maps", "atlantis"], "unknown map 'atlantis'"),
         (["--preset", str(TINY), "--episodes", "150"], "must be a multiple of L"),
         (["--preset", str(TINY), "--seeds", "0"], "--seeds must be at least 1"),
+        (["--preset", str(TINY), "--maps", "maze:abc"], "--maps maze:abc: noise 'abc' is not a number"),
     ],
 )
 def test_bad_input_exits_2_with_a_message(tmp_path, args, message):
@@ -158,6 +191,8 @@ def test_dry_run_prints_the_grid_and_a_measured_estimate(tmp_path):
     assert lines[0].split()[:2] == ["agent", "map"]
     assert any(line.startswith("DQN") and "barto-small" in line for line in lines)
     low, high = map(float, re.search(r"estimated ([\d.]+) to ([\d.]+) hours", result.stdout).groups())
+    assert lines[0].split()[-3:] == ["GiB", "hours", "(low-high)"]  # replay memory per run
+    assert re.search(r"replay memory of the largest run: [\d.]+ GiB", result.stdout)
     assert 0 <= low <= high
     assert not (tmp_path / "o").exists()  # a dry run writes nothing
 
@@ -230,3 +265,48 @@ def test_train_marks_or_stops_on_divergence():
     _, records = train(normal, jax.random.key(0))
     assert records["diverged_seeds"] == [] and all(c["params_finite"].all() for c in records["calls"])
     assert all(np.isfinite(c["loss"]).all() and (c["q_abs_max"] > 0).all() for c in records["calls"])
+
+
+def test_colliding_agent_folders_and_an_out_that_is_a_file_are_refused(tmp_path):
+    preset = tmp_path / "twins.toml"
+    preset.write_text(
+        TINY.read_text().replace('name = "DQN"', 'name = "DQN a"')
+        + '\n[[agents]]\nname = "DQN_a"\nlearner = "dqn"\nmethod = "none"\n'
+    )
+    with pytest.raises(
+        sweep.SweepError, match="agents 'DQN a' and 'DQN_a' map to the same folder 'DQN_a__barto-small'"
+    ):
+        sweep.build_jobs(sweep.load_preset(str(preset)))
+    out = tmp_path / "file"
+    out.write_text("not a folder")
+    result = _sweep("--preset", str(TINY), "--out", str(out), timeout=120)
+    assert result.returncode == 2 and f"error: --out {out} is a file, not a folder" in result.stderr
+
+
+def test_a_changed_track_is_not_resumed_and_progress_shows_off_a_terminal(tmp_path):
+    track = tmp_path / "strip.track"
+    track.write_text("dim: 3 12\nxxxxxxxxxxxx\ns..........g\nxxxxxxxxxxxx\n")
+    preset = tmp_path / "strip.toml"
+    preset.write_text(
+        f'episodes = 200\nseeds = 1\nsnapshot_every = 100\n[[maps]]\nname = "{track}"\nnoise = 0.0\n'
+        '[dqn]\nbatch_size = 64\n[[agents]]\nname = "DQN"\nlearner = "dqn"\nmethod = "none"\n'
+    )
+    out = tmp_path / "out"
+    first = _sweep("--preset", str(preset), "--out", str(out), "--no-report", "--episodes", "100")
+    assert first.returncode == 0, first.stderr[-2000:]
+    # off a terminal: a line per phase and per finished call, not one line at the very end
+    lines = first.stderr.splitlines()
+    assert any(line.endswith("strip.track: training") for line in lines), first.stderr
+    assert any("strip.track: 100/100 episodes" in line for line in lines)
+    assert any("final evaluation (exact)" in line for line in lines) and any(
+        "done: initial GRP" in line for line in lines
+    )
+    (run,) = out.glob("DQN__*")
+    (run / "summary.json").unlink()  # as if the run were unfinished
+    track.write_text("dim: 3 12\nxxxxxxxxxxxx\ns.........xg\nxxxxxxxxxxxx\n")
+    again = _sweep("--preset", str(preset), "--out", str(out), "--no-report", "--episodes", "100")
+    assert (
+        again.returncode == 2
+        and "error: the track" in again.stderr
+        and "changed since the run" in again.stderr
+    )

@@ -77,3 +77,14 @@ def test_features_match_racetrackgym_on_thesis_maps():
 def test_max_speed_bound():
     track = load_track("maze")  # 29 x 30: 7 * 8 / 2 = 28 <= 28 and 8 * 9 / 2 = 36 > 28
     assert track.max_speed == (7, 7)
+
+
+def test_binary_or_non_utf8_track_is_a_track_error(tmp_path):
+    binary = tmp_path / "bin.track"
+    binary.write_bytes(b"dim: 2 2\n\xff\xfe\n..\n")
+    with pytest.raises(TrackError, match=r"bin.track: not a text track file \(byte 9 is not UTF-8\)"):
+        load_track(binary)
+    nul = tmp_path / "nul.track"
+    nul.write_bytes(b"dim: 1 2\n\x00s\n")
+    with pytest.raises(TrackError, match="NUL bytes"):
+        load_track(nul)
