@@ -56,8 +56,8 @@ class RunConfig:
     shard_seeds: bool = False  # lay the seed axis over the local devices
 
     def __post_init__(self):
-        if self.episodes < 1 or self.seeds < 1 or self.max_steps < 1:
-            raise ValueError("episodes, seeds and max_steps must be positive")
+        if self.episodes < 1 or self.seeds < 1 or self.max_steps < 1 or self.snapshot_every < 1:
+            raise ValueError("episodes, seeds, max_steps and snapshot_every must be positive")
         if not 0 <= self.noise <= 1:
             raise ValueError(f"noise must lie in [0, 1], got {self.noise}")
         if self.collision not in COLLISION_RULES:

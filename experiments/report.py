@@ -10,6 +10,7 @@ share of pseudo starts).
 
 from __future__ import annotations
 
+import csv
 import sys
 from pathlib import Path
 
@@ -161,13 +162,52 @@ def _heatmaps(out: Path, row, folder: Path) -> list[str]:
     return names
 
 
+class ReportError(ValueError):
+    """A results folder the report cannot be built from; the message names the file."""
+
+
+REQUIRED = (
+    "agent",
+    "map",
+    "method",
+    "initial_grp",
+    "initial_return",
+    "initial_var",
+    "global_grp",
+    "global_return",
+)
+
+
+def read_rows(table: Path) -> list[dict]:
+    """The results table, checked: a header with the columns the report draws, numbers
+    where numbers belong, and at least one row."""
+    if not table.exists():
+        raise ReportError(f"{table} does not exist: run the sweep first")
+    try:
+        rows = results.read_table(table)
+    except (OSError, UnicodeDecodeError, csv.Error) as err:
+        raise ReportError(f"{table} cannot be read: {err}") from None
+    if not rows:
+        raise ReportError(f"{table} holds no runs")
+    missing = [c for c in REQUIRED if c not in rows[0]]
+    if missing:
+        raise ReportError(
+            f"{table} lacks the columns {', '.join(missing)} (edited by hand?); rerun the sweep to rewrite it"
+        )
+    for n, row in enumerate(rows, start=2):
+        for column in REQUIRED[3:]:
+            try:
+                float(row[column])
+            except (TypeError, ValueError):
+                raise ReportError(f"{table}:{n}: {column} = {row[column]!r} is not a number") from None
+    return rows
+
+
 def build_report(out: Path) -> Path:
     """Draw every figure of the results folder ``out`` and write ``out/report.md``."""
     out = Path(out)
     table = out / "results.csv"
-    if not table.exists():
-        raise FileNotFoundError(f"{table} does not exist: run the sweep first")
-    rows = results.read_table(table)
+    rows = read_rows(table)
     folder = out / "figures"
     folder.mkdir(parents=True, exist_ok=True)
     maps = list(dict.fromkeys(r["map"] for r in rows))
@@ -242,7 +282,7 @@ def main(argv=None) -> int:
         return 2
     try:
         print(build_report(Path(argv[0])))
-    except FileNotFoundError as err:
+    except ReportError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     return 0

@@ -21,6 +21,7 @@ import io
 import json
 import os
 import re
+import zipfile
 from pathlib import Path
 
 import jax
@@ -55,6 +56,10 @@ def atomic_savez(path: Path, **arrays) -> None:
     atomic_write_bytes(path, buffer.getvalue())
 
 
+class CorruptFileError(OSError):
+    """A results file that cannot be read back (truncated, overwritten, not ours)."""
+
+
 def _to_numpy(leaf):
     if isinstance(leaf, jax.Array) and jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
         return np.asarray(jax.random.key_data(leaf))
@@ -70,8 +75,11 @@ def save_pytree(path: Path, tree, **extra) -> None:
 def load_pytree(path: Path, like, check_shapes: bool = True):
     """Leaves saved by ``save_pytree`` put back into the structure of ``like``; and the
     extra arrays. Raises ValueError when the file does not fit the structure."""
-    with np.load(path) as data:
-        stored = {k: data[k] for k in data.files}
+    try:
+        with np.load(path) as data:
+            stored = {k: data[k] for k in data.files}
+    except (ValueError, EOFError, zipfile.BadZipFile) as err:
+        raise CorruptFileError(f"{path} is corrupt ({err})") from None
     leaves, treedef = jax.tree.flatten(like)
     saved = [stored.pop(f"leaf{i:05d}", None) for i in range(len(leaves))]
     if any(s is None for s in saved) or any(k.startswith("leaf") for k in stored):

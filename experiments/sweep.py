@@ -11,14 +11,20 @@ command skips finished runs and resumes unfinished ones from their last finished
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import dataclasses
+import difflib
+import fcntl
 import importlib.resources
 import itertools
 import json
+import multiprocessing
 import os
+import socket
 import sys
 import time
 import tomllib
+import zipfile
 from pathlib import Path
 
 import jax
@@ -30,7 +36,7 @@ from dsmc.esr import Run, RunConfig, diverged, replay_memory
 from dsmc.stages import StageConfig
 from experiments import results
 from experiments.evaluate import final_evaluation
-from experiments.report import build_report
+from experiments.report import ReportError, build_report
 from racetrack_jax import TrackError, load_track
 
 RUN_KEYS = {"episodes", "seeds", "snapshot_every", "random_start", "max_steps", "collision", "on_divergence"}
@@ -60,9 +66,102 @@ def preset_names() -> list[str]:
     return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
 
 
+def _field_types(cls) -> dict[str, str]:
+    return {f.name: str(f.type) for f in dataclasses.fields(cls)}
+
+
+RUN_TYPES = {k: v for k, v in _field_types(RunConfig).items() if k in RUN_KEYS}
+SECTIONS = {
+    "stage": _field_types(StageConfig),
+    "dqn": _field_types(DQNConfig),
+    "ppo": _field_types(PPOConfig),
+}
+AGENT_TYPES = {"name": "str", **SECTIONS["ppo"], **SECTIONS["dqn"], **SECTIONS["stage"]}
+AGENT_TYPES.pop("replay")  # implied by learner and method
+SECTIONS["dqn"].pop("replay")
+MAP_TYPES = {"name": "str", "noise": "float"}
+TOP_TYPES = {"description": "str", **RUN_TYPES}
+
+
+def _type_ok(value, annotation: str) -> bool:
+    """Whether a TOML value fits a dataclass field's annotation (int, float, bool, str,
+    tuple[int, ...], optionally | None)."""
+    kinds = [a.strip() for a in annotation.split("|") if a.strip() != "None"]
+    for kind in kinds:
+        if kind == "bool" and isinstance(value, bool):
+            return True
+        if kind == "int" and isinstance(value, int) and not isinstance(value, bool):
+            return True
+        if kind == "float" and isinstance(value, int | float) and not isinstance(value, bool):
+            return True
+        if kind == "str" and isinstance(value, str):
+            return True
+        if (
+            kind.startswith("tuple")
+            and isinstance(value, list)
+            and value
+            and all(_type_ok(v, "int") for v in value)
+        ):
+            return True
+    return False
+
+
+def _check_table(table: dict, types: dict[str, str], where: str, grid: bool = False) -> None:
+    """Every key known (with the nearest valid key named) and every value of its type; with
+    ``grid``, a list value is a grid of values of the type."""
+    for key, value in table.items():
+        if key not in types:
+            near = difflib.get_close_matches(key, types, n=1)
+            hint = f"; did you mean {near[0]!r}?" if near else f"; valid keys: {', '.join(sorted(types))}"
+            raise SweepError(f"{where}: unknown key {key!r}{hint}")
+        kind = types[key]
+        values = value if grid and isinstance(value, list) and not kind.startswith("tuple") else [value]
+        if (
+            grid
+            and isinstance(value, list)
+            and kind.startswith("tuple")
+            and value
+            and isinstance(value[0], list)
+        ):
+            values = value  # a grid of layer-size lists
+        for v in values:
+            if not _type_ok(v, kind):
+                raise SweepError(f"{where}: {key} = {v!r} is not of type {kind.replace(' | None', '')}")
+
+
+def validate_preset(preset: dict, source: str) -> None:
+    """Check every table and key of a preset against the schema before anything runs."""
+    known = {**TOP_TYPES, "maps": "list", "agents": "list", **dict.fromkeys(SECTIONS, "table")}
+    _check_table(
+        {k: v for k, v in preset.items() if k not in ("maps", "agents", *SECTIONS)}, known | TOP_TYPES, source
+    )
+    for section, types in SECTIONS.items():
+        if section in preset:
+            if not isinstance(preset[section], dict):
+                raise SweepError(f"{source}: [{section}] must be a table")
+            _check_table(preset[section], types, f"{source} [{section}]")
+    for key in ("maps", "agents"):
+        if (
+            not isinstance(preset.get(key), list)
+            or not preset[key]
+            or not all(isinstance(e, dict) for e in preset[key])
+        ):
+            raise SweepError(f"{source}: needs a non-empty [[{key}]] list")
+    for i, entry in enumerate(preset["maps"]):
+        _check_table(entry, MAP_TYPES, f"{source} [[maps]] #{i + 1}")
+        if "name" not in entry:
+            raise SweepError(f"{source} [[maps]] #{i + 1}: needs a name")
+    for i, entry in enumerate(preset["agents"]):
+        _check_table(
+            entry, AGENT_TYPES, f"{source} [[agents]] #{i + 1} ({entry.get('name', '?')})", grid=True
+        )
+
+
 def load_preset(name_or_path: str) -> dict:
     path = Path(name_or_path)
-    if path.suffix == ".toml" and path.is_file():
+    if path.suffix == ".toml" or path.parent != Path("."):
+        if not path.is_file():
+            raise SweepError(f"{path}: no such preset file")
         text, source = path.read_text(), str(path)
     else:
         if name_or_path not in preset_names():
@@ -73,19 +172,23 @@ def load_preset(name_or_path: str) -> dict:
         preset = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise SweepError(f"{source}: malformed TOML: {err}") from err
-    for key in ("maps", "agents"):
-        if not isinstance(preset.get(key), list) or not preset[key]:
-            raise SweepError(f"{source}: needs a non-empty [[{key}]] list")
+    validate_preset(preset, source)
     return preset
 
 
 def _expand(agent: dict) -> list[dict]:
     """An agent entry whose values are lists stands for their product (name: a template)."""
-    grid = {k: v for k, v in agent.items() if isinstance(v, list)}
+    layers = lambda k, v: AGENT_TYPES.get(k, "").startswith("tuple") and not isinstance(v[0], list)
+    grid = {k: v for k, v in agent.items() if isinstance(v, list) and v and not layers(k, v)}
     out = []
     for values in itertools.product(*grid.values()) if grid else [()]:
         entry = {**agent, **dict(zip(grid, values, strict=True))}
-        entry["name"] = str(agent.get("name", "agent")).format(**entry)
+        try:
+            entry["name"] = str(agent.get("name", "agent")).format(**entry)
+        except (KeyError, IndexError, ValueError) as err:
+            raise SweepError(
+                f"agent name template {agent.get('name')!r}: no setting {err} to fill it"
+            ) from None
         out.append(entry)
     return out
 
@@ -126,7 +229,8 @@ def build_jobs(
             names.add(agent["name"])
 
             def pick(keys, section, agent=agent):
-                return {**preset.get(section, {}), **{k: v for k, v in agent.items() if k in keys}}
+                chosen = {**preset.get(section, {}), **{k: v for k, v in agent.items() if k in keys}}
+                return {k: tuple(v) if isinstance(v, list) else v for k, v in chosen.items()}  # layer sizes
 
             try:
                 stage = StageConfig(**pick(STAGE_KEYS, "stage"))
@@ -187,20 +291,46 @@ class Progress:
 
 
 # --- one run ---------------------------------------------------------------------------------
+def read_json(path: Path, fix: str) -> dict:
+    """A JSON file of the results folder; a corrupt one is a SweepError naming it and ``fix``."""
+    try:
+        return json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise SweepError(f"{path} is corrupt or unreadable ({err}); {fix}") from None
+
+
+def restart_hint(job: Job) -> str:
+    return f"run again with --restart-run {job.slug} to discard this run's partial state"
+
+
+def check_calls(folder: Path, done: int, job: Job) -> None:
+    """Every call file a resumed run needs is there and readable (found now, not after training)."""
+    for i in range(done):
+        path = folder / f"call-{i:04d}.npz"
+        try:
+            with np.load(path) as data:
+                data.files  # noqa: B018 (reads the archive's directory)
+        except FileNotFoundError:
+            raise SweepError(f"{path} is missing; {restart_hint(job)}") from None
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
+            raise SweepError(f"{path} is corrupt ({err}); {restart_hint(job)}") from None
+
+
 def run_job(job: Job, out: Path, final_eval: str = "exact", label: str = "") -> dict:
     folder = out / job.slug
     summary_path = folder / "summary.json"
     if summary_path.exists():
-        return json.loads(summary_path.read_text())
+        return read_json(summary_path, restart_hint(job))
     folder.mkdir(parents=True, exist_ok=True)
     config_path = folder / "config.json"
     wanted = job_record(job)
     divergence = folder / "diverged.json"
-    if divergence.exists() and config_path.exists() and json.loads(config_path.read_text()) != wanted:
+    stored = read_json(config_path, restart_hint(job)) if config_path.exists() else None
+    if divergence.exists() and stored is not None and stored != wanted:
         # the diverged run is of no use: a changed configuration starts the run afresh
         for stale in [*folder.glob("call-*.npz"), folder / "checkpoint.npz", divergence]:
             stale.unlink(missing_ok=True)
-    elif config_path.exists() and (stored := json.loads(config_path.read_text())) != wanted:
+    elif stored is not None and stored != wanted:
         if {**stored, "track_sha1": None} == {**wanted, "track_sha1": None}:
             raise SweepError(
                 f"the track {job.config.map!r} changed since the run in {folder} started (content "
@@ -214,9 +344,15 @@ def run_job(job: Job, out: Path, final_eval: str = "exact", label: str = "") -> 
     done, marked = 0, {}
     checkpoint = folder / "checkpoint.npz"
     if checkpoint.exists():
-        carry, extra = results.load_checkpoint(checkpoint, carry)
+        try:
+            carry, extra = results.load_checkpoint(checkpoint, carry)
+        except results.CorruptFileError as err:
+            raise SweepError(f"{err}; {restart_hint(job)}") from None
+        except (ValueError, KeyError) as err:  # the run code's own message: another run's state
+            raise SweepError(f"{str(err).strip(chr(39))}; {restart_hint(job)}") from None
         done = int(extra["calls"])
         marked = {int(s): int(c) for s, c in extra.get("marked", np.zeros((0, 2), np.int64))}
+        check_calls(folder, done, job)
     progress = Progress(folder / "log.txt", label or job.slug, job.config.episodes)
     first = plan[done - 1]["end"] if done else 0
     started = time.perf_counter()
@@ -267,26 +403,116 @@ def run_job(job: Job, out: Path, final_eval: str = "exact", label: str = "") -> 
     row = summary["row"]
     progress.log_line(f"done: initial GRP {row['initial_grp']:.3f}, global GRP {row['global_grp']:.3f}")
     summary["train_seconds_this_process"] = time.perf_counter() - started
+    summary["process"] = process_info()
     results.atomic_write_json(summary_path, summary)
     checkpoint.unlink(missing_ok=True)  # the summary and the call files hold everything kept
     return summary
 
 
+def process_info() -> dict:
+    """Where a run executed: its process, host and (in a Ray worker) Ray node."""
+    info = {"pid": os.getpid(), "host": socket.gethostname()}
+    ray = sys.modules.get("ray")
+    if ray is not None and ray.is_initialized():
+        context = ray.get_runtime_context()
+        info |= {"ray_node": context.get_node_id(), "ray_worker": context.get_worker_id()}
+    return info
+
+
+def check_ray_address(address: str) -> None:
+    """A HOST:PORT address must answer before Ray is asked (Ray itself retries for minutes)."""
+    host, _, port = address.rpartition(":")
+    if not host or not port.isdigit():
+        raise SweepError(f"--address {address!r}: expected HOST:PORT or 'auto'")
+    try:
+        socket.create_connection((host, int(port)), timeout=5).close()
+    except OSError as err:
+        raise SweepError(
+            f"--address {address}: no Ray cluster answers there ({err.strerror or err})"
+        ) from None
+
+
 def run_on_ray(jobs: list[Job], out: Path, final_eval: str, address: str | None) -> list[dict]:
-    """Each (agent type, map) run as a Ray task on an existing cluster; the same folders and
-    skip / resume rules (``out`` must be a path every node sees). Results in job order."""
+    """Each (agent type, map) run as a Ray task on the cluster at ``address`` ('auto': the
+    one this machine belongs to); the same folders and skip / resume rules (``out`` must be
+    a path every node sees). Results in job order."""
     try:
         import ray
     except ImportError as err:
         raise SweepError("--executor ray needs Ray: pip install '.[ray]'") from err
-    ray.init(address=address or "auto", ignore_reinit_error=True, log_to_driver=False)
+    address = address or "auto"
+    if address != "auto":
+        check_ray_address(address)
+    try:
+        ray.init(address=address, log_to_driver=False)
+    except (ConnectionError, RuntimeError, ValueError) as err:
+        raise SweepError(f"--address {address}: cannot connect to a Ray cluster ({err})") from None
     task = ray.remote(num_cpus=1)(run_job)
     try:
-        return ray.get(
-            [task.remote(job, out.resolve(), final_eval, f"{job.agent} @ {job.map}") for job in jobs]
-        )
+        refs = [task.remote(job, out.resolve(), final_eval, f"{job.agent} @ {job.map}") for job in jobs]
+        return ray.get(refs)
+    except ray.exceptions.RayTaskError as err:
+        if isinstance(err.cause, SweepError):
+            raise SweepError(str(err.cause)) from None
+        raise
     finally:
         ray.shutdown()
+
+
+def run_local(jobs: list[Job], out: Path, final_eval: str, n_jobs: int) -> list[dict]:
+    """The runs in this process (``n_jobs`` 1) or in a pool of ``n_jobs`` processes; results
+    in job order either way."""
+    labels = [f"[{k + 1}/{len(jobs)}] {job.agent} @ {job.map}" for k, job in enumerate(jobs)]
+    if n_jobs == 1:
+        return [run_job(job, out, final_eval, label) for job, label in zip(jobs, labels, strict=True)]
+    context = multiprocessing.get_context("spawn")  # JAX holds threads: no fork
+    with concurrent.futures.ProcessPoolExecutor(max_workers=n_jobs, mp_context=context) as pool:
+        futures = [
+            pool.submit(run_job, job, out, final_eval, label) for job, label in zip(jobs, labels, strict=True)
+        ]
+        try:
+            return [f.result() for f in futures]
+        except BaseException:
+            for f in futures:
+                f.cancel()
+            raise
+
+
+def collect_rows(out: Path, order: list[str]) -> list[dict]:
+    """The results table: one row per finished run in ``out``, whatever command ran it;
+    runs of ``order`` (the folder's grid) first, in that order."""
+    finished = {p.parent.name: p for p in out.glob("*/summary.json")}
+    slugs = [s for s in order if s in finished] + sorted(set(finished) - set(order))
+    return [read_json(finished[s], "remove that run's folder to run it again")["row"] for s in slugs]
+
+
+class FolderLock:
+    """An exclusive lock on a results folder: a second sweep on it fails at once instead of
+    racing on sweep.json and repeating work."""
+
+    def __init__(self, out: Path):
+        self.path = out / ".sweep.lock"
+
+    def __enter__(self):
+        self.file = open(self.path, "a+")
+        try:
+            fcntl.flock(self.file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self.file.seek(0)
+            holder = self.file.read().strip() or "another process"
+            self.file.close()
+            raise SweepError(
+                f"another sweep ({holder}) is running on {self.path.parent}; wait for it or use another --out"
+            ) from None
+        self.file.seek(0)
+        self.file.truncate()
+        self.file.write(f"pid {os.getpid()}")
+        self.file.flush()
+        return self
+
+    def __exit__(self, *exc):
+        fcntl.flock(self.file, fcntl.LOCK_UN)
+        self.file.close()
 
 
 # --- dry run ----------------------------------------------------------------------------------
@@ -404,6 +630,15 @@ def parse_args(argv):
         "--address", help="Ray cluster address (default: connect to a running cluster, 'auto')"
     )
     parser.add_argument(
+        "--jobs", type=int, default=1, help="local: runs at once, each in its own process (default 1)"
+    )
+    parser.add_argument(
+        "--restart-run",
+        action="append",
+        metavar="RUN",
+        help="discard the partial state of run folder RUN (repeatable) and run it afresh",
+    )
+    parser.add_argument(
         "--shard-seeds",
         action="store_true",
         help="lay each run's seed axis over all local JAX devices (when they divide the seeds)",
@@ -413,6 +648,8 @@ def parse_args(argv):
         parser.error("--seeds must be at least 1")
     if args.episodes is not None and args.episodes < 1:
         parser.error("--episodes must be at least 1")
+    if args.jobs < 1:
+        parser.error("--jobs must be at least 1")
     return args
 
 
@@ -449,28 +686,8 @@ def main(argv=None) -> int:
             print_estimate(jobs, estimate(jobs), memory)
             return 0
         check_out(args.out)
-        sweep_file = args.out / "sweep.json"
-        if sweep_file.exists():
-            stored = json.loads(sweep_file.read_text())
-            for slug, job in grid["jobs"].items():
-                # a run never started, or stopped by divergence, takes the new config
-                folder = args.out / slug
-                replaceable = (folder / "diverged.json").exists() or not (folder / "config.json").exists()
-                # a changed track is named by run_job, with both contents
-                same = lambda a, b: {**a, "track_sha1": None} == {**b, "track_sha1": None}
-                if slug in stored.get("jobs", {}) and not same(stored["jobs"][slug], job) and not replaceable:
-                    raise SweepError(
-                        f"{args.out} holds results of a different config for {slug}; use another --out"
-                    )
-            grid["jobs"] = {**stored.get("jobs", {}), **grid["jobs"]}
-        results.atomic_write_json(sweep_file, grid)
-        rows = []
-        for k, job in enumerate(jobs):
-            summary = run_job(
-                job, args.out, args.final_eval, label=f"[{k + 1}/{len(jobs)}] {job.agent} @ {job.map}"
-            )
-            rows.append(summary["row"])
-            results.write_table(args.out / "results.csv", rows)
+        with FolderLock(args.out):
+            rows = run_grid(args, jobs, grid)
     except SweepError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -478,10 +695,54 @@ def main(argv=None) -> int:
         print("\nstopped: run the same command again to resume from the last finished call", file=sys.stderr)
         return 130
     if not args.no_report:
-        path = build_report(args.out)
+        try:
+            path = build_report(args.out)
+        except ReportError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
         print(f"report: {path}")
-    print(f"results: {args.out / 'results.csv'}")
+    print(f"results: {args.out / 'results.csv'} ({len(rows)} runs)")
     return 0
+
+
+def run_grid(args, jobs: list[Job], grid: dict) -> list[dict]:
+    """Record the grid in sweep.json, run what is not finished, and write the table of every
+    finished run in the folder (the caller holds the folder's lock)."""
+    sweep_file = args.out / "sweep.json"
+    for slug in args.restart_run or ():
+        if slug not in grid["jobs"]:
+            raise SweepError(f"--restart-run {slug}: no such run in this grid ({', '.join(grid['jobs'])})")
+        folder = args.out / slug
+        for stale in [
+            *folder.glob("call-*.npz"),
+            *(folder / n for n in ("checkpoint.npz", "config.json", "diverged.json", "summary.json")),
+        ]:
+            stale.unlink(missing_ok=True)
+    if sweep_file.exists():
+        stored = read_json(sweep_file, "remove it: each run's folder keeps its own state")
+        for slug, job in grid["jobs"].items():
+            # a run never started, or stopped by divergence, takes the new config
+            folder = args.out / slug
+            replaceable = (folder / "diverged.json").exists() or not (folder / "config.json").exists()
+            # a changed track is named by run_job, with both contents
+            same = lambda a, b: {**a, "track_sha1": None} == {**b, "track_sha1": None}
+            if slug in stored.get("jobs", {}) and not same(stored["jobs"][slug], job) and not replaceable:
+                raise SweepError(
+                    f"{args.out} holds results of a different config for {slug}; use another --out"
+                )
+        grid["jobs"] = {**stored.get("jobs", {}), **grid["jobs"]}
+    results.atomic_write_json(sweep_file, grid)
+    order = list(grid["jobs"])
+    try:
+        if args.executor == "ray":
+            run_on_ray(jobs, args.out, args.final_eval, args.address)
+        else:
+            run_local(jobs, args.out, args.final_eval, args.jobs)
+    finally:  # the finished runs are in the table even when a later one fails
+        rows = collect_rows(args.out, order)
+        if rows:
+            results.write_table(args.out / "results.csv", rows)
+    return rows
 
 
 if __name__ == "__main__":

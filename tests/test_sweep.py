@@ -1,5 +1,6 @@
 import csv
 import dataclasses
+import json
 import os
 import re
 import signal
@@ -178,6 +179,9 @@ def test_ray_executor_on_a_local_cluster(tmp_path):
         )
         assert local.returncode == 0, local.stderr
         assert rows == _rows(tmp_path / "local" / "results.csv")  # same results, same layout
+        for run in out.glob("*/summary.json"):  # each run executed in a Ray worker process
+            process = json.loads(run.read_text())["process"]
+            assert process["ray_node"] and process["ray_worker"] and process["pid"] != os.getpid()
         again = _sweep(*on_ray)
         assert again.returncode == 0 and _rows(out / "results.csv") == rows  # finished runs are skipped
     finally:
@@ -310,3 +314,130 @@ def test_a_changed_track_is_not_resumed_and_progress_shows_off_a_terminal(tmp_pa
         and "error: the track" in again.stderr
         and "changed since the run" in again.stderr
     )
+
+
+@pytest.mark.parametrize(
+    "old, new, message",
+    [
+        ("episodes = 400", "episods = 400", "unknown key 'episods'; did you mean 'episodes'?"),
+        ("noise = 0.1", "nosie = 0.1", "[[maps]] #1: unknown key 'nosie'; did you mean 'noise'?"),
+        ("[dqn]", "[dqnn]", "unknown key 'dqnn'; did you mean 'dqn'?"),
+        ("random_start = false", 'random_start = "no"', "random_start = 'no' is not of type bool"),
+        ("batch_size = 64", "batch_size = 1.5", "[dqn]: batch_size = 1.5 is not of type int"),
+        ("seeds = 2", "seeds = true", "seeds = True is not of type int"),
+        ("batch_size = 64", 'batch_size = 64\nhidden = "64"', "[dqn]: hidden = '64' is not of type tuple"),
+        ("noise = 0.1", 'noise = "abc"', "[[maps]] #1: noise = 'abc' is not of type float"),
+        ("snapshot_every = 100", "snapshot_every = 0", "snapshot_every must be positive"),
+        ('name = "DQN"', 'name = "DQN {foo}"', "agent name template 'DQN {foo}': no setting 'foo'"),
+        ('limit = "single"', 'limt = "single"', "unknown key 'limt'; did you mean 'limit'?"),
+    ],
+)
+def test_presets_are_strict(tmp_path, old, new, message):
+    preset = tmp_path / "p.toml"
+    assert old in TINY.read_text()
+    preset.write_text(TINY.read_text().replace(old, new, 1))
+    with pytest.raises(sweep.SweepError) as err:
+        sweep.build_jobs(sweep.load_preset(str(preset)))
+    assert message in str(err.value) and str(preset) in str(err.value) or "agent" in str(err.value), str(
+        err.value
+    )
+    assert message in str(err.value), str(err.value)
+
+
+def test_a_missing_preset_file_says_so_and_layer_sizes_are_read(tmp_path):
+    with pytest.raises(sweep.SweepError, match="no such preset file"):
+        sweep.load_preset(str(tmp_path / "absent.toml"))
+    preset = tmp_path / "p.toml"
+    preset.write_text(TINY.read_text().replace("batch_size = 64", "batch_size = 64\nhidden = [32, 32]"))
+    assert {j.config.dqn.hidden for j in sweep.build_jobs(sweep.load_preset(str(preset)))} == {(32, 32)}
+
+
+def test_an_unreachable_ray_address_is_a_clear_error(tmp_path):
+    result = _sweep(
+        "--preset",
+        str(TINY),
+        "--out",
+        str(tmp_path / "o"),
+        "--executor",
+        "ray",
+        "--address",
+        "127.0.0.1:1",
+        timeout=120,
+    )
+    assert (
+        result.returncode == 2
+        and "error: --address 127.0.0.1:1: no Ray cluster answers there" in result.stderr
+    )
+    assert not list((tmp_path / "o").glob("*/config.json"))  # nothing ran locally instead
+
+
+def test_one_table_per_folder_a_lock_and_corrupt_files(tmp_path):
+    out = tmp_path / "out"
+    dqn_only = tmp_path / "dqn.toml"
+    dqn_only.write_text(
+        TINY.read_text().split("[[agents]]")[0]
+        + '[[agents]]\nname = "DQN"\nlearner = "dqn"\nmethod = "none"\n'
+    )
+    eidp_only = tmp_path / "eidp.toml"
+    eidp_only.write_text(
+        TINY.read_text().split("[[agents]]")[0] + "[[agents]]" + TINY.read_text().split("[[agents]]")[2]
+    )
+    short = ["--no-report", "--episodes", "200"]
+    assert _sweep("--preset", str(dqn_only), "--out", str(out), *short).returncode == 0
+    second = _sweep("--preset", str(eidp_only), "--out", str(out), *short)
+    assert second.returncode == 0, second.stderr[-2000:]
+    assert [r["agent"] for r in _rows(out / "results.csv")] == [
+        "DQN",
+        "EIDP-G crash single",
+    ]  # both commands' runs
+    # a second sweep on a locked folder fails at once, naming the holder
+    with sweep.FolderLock(out):
+        locked = _sweep("--preset", str(dqn_only), "--out", str(out), *short, timeout=120)
+    assert (
+        locked.returncode == 2 and f"another sweep (pid {os.getpid()}) is running on {out}" in locked.stderr
+    )
+    # corrupt state names its file and the way out
+    (out / "sweep.json").write_text("{ not json")
+    broken = _sweep("--preset", str(dqn_only), "--out", str(out), *short, timeout=120)
+    assert broken.returncode == 2 and f"{out / 'sweep.json'} is corrupt or unreadable" in broken.stderr
+    (out / "sweep.json").unlink()
+    run = out / "DQN__barto-small"
+    (run / "summary.json").unlink()  # unfinished again: it resumes from its checkpoint...
+    sweep.results.save_checkpoint(run / "checkpoint.npz", {"unrelated": np.zeros(3)}, calls=np.int64(1))
+    mismatch = _sweep("--preset", str(dqn_only), "--out", str(out), *short, timeout=120)
+    assert mismatch.returncode == 2 and "does not match this run's state" in mismatch.stderr
+    assert "--restart-run DQN__barto-small" in mismatch.stderr and "Traceback" not in mismatch.stderr
+    (run / "checkpoint.npz").write_bytes(b"garbage")
+    corrupt = _sweep("--preset", str(dqn_only), "--out", str(out), *short, timeout=120)
+    assert corrupt.returncode == 2 and "checkpoint.npz is corrupt" in corrupt.stderr
+    restarted = _sweep(
+        "--preset", str(dqn_only), "--out", str(out), *short, "--restart-run", "DQN__barto-small"
+    )
+    assert restarted.returncode == 0, restarted.stderr[-2000:]
+    assert [r["agent"] for r in _rows(out / "results.csv")] == ["DQN", "EIDP-G crash single"]
+    # the report refuses a hand-edited table with a line
+    (out / "results.csv").write_text("agent,map\nDQN,barto-small\n")
+    report = subprocess.run(
+        [sys.executable, "-m", "experiments.report", str(out)], capture_output=True, text=True
+    )
+    assert report.returncode == 2 and "lacks the columns method, initial_grp" in report.stderr
+    (out / "results.csv").write_text("")
+    report = subprocess.run(
+        [sys.executable, "-m", "experiments.report", str(out)], capture_output=True, text=True
+    )
+    assert report.returncode == 2 and "holds no runs" in report.stderr
+
+
+def test_missing_call_files_are_found_at_resume(tmp_path):
+    out = tmp_path / "out"
+    job = sweep.build_jobs(sweep.load_preset(str(TINY)), episodes=200)[0]
+    sweep.run_job(job, out)
+    run = out / job.slug
+    (run / "summary.json").unlink()
+    assert not (run / "checkpoint.npz").exists()  # a finished run left none; make an unfinished one
+    plan_run = sweep.Run(job.config)
+    carry = plan_run.init(jax.random.key(0))
+    sweep.results.save_checkpoint(run / "checkpoint.npz", carry, calls=np.int64(2))
+    (run / "call-0001.npz").unlink()
+    with pytest.raises(sweep.SweepError, match=r"call-0001.npz is missing; run again with --restart-run"):
+        sweep.run_job(job, out)
