@@ -2,7 +2,16 @@
 exact values of the induced Markov chain, and optimal values (thesis sections 4.2-4.3)."""
 
 from dsmc.bounds import hoeffding_half_width, sample_size, wilson_interval
-from dsmc.exact import ExactValues, OptimalValues, StateSpace, exact, optimal, policy_values, state_space
+from dsmc.exact import (
+    ExactValues,
+    OptimalValues,
+    StateSpace,
+    exact,
+    optimal,
+    policy_values,
+    state_space,
+    state_space_bytes,
+)
 from dsmc.heatmap import cell_map, save_heatmap
 from dsmc.policies import (
     FunctionPolicy,
@@ -38,5 +47,6 @@ __all__ = [
     "sample_size",
     "start_states",
     "state_space",
+    "state_space_bytes",
     "wilson_interval",
 ]

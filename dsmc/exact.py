@@ -87,6 +87,23 @@ class StateSpace:
 
 _SPACES: dict[tuple[int, str], StateSpace] = {}
 
+# peak bytes of _build_state_space per candidate (free cell x velocity in the bound): its
+# position and velocity, 9 successors' positions, velocities, outcomes and dense indices;
+# and per entry of the dense (cell, velocity) index
+_BYTES_PER_CANDIDATE = 16 + 9 * (16 + 4 + 1 + 8 + 4)
+_BYTES_PER_DENSE = 8 + 4
+
+
+def state_space_bytes(env: Racetrack) -> int:
+    """The peak memory that building ``state_space(env)`` takes (the exact engine's and the
+    pseudo tables' cost on this map), without building it: the arrays' bytes times 1.5 for
+    the temporaries around them (the peak measured 1.25-1.45 times the arrays' bytes)."""
+    height, width = env.track.shape
+    side = 2 * env.max_speed + 1
+    n_candidates = len(env.track.free_cells) * side * side
+    arrays = n_candidates * _BYTES_PER_CANDIDATE + height * width * side * side * _BYTES_PER_DENSE
+    return int(1.5 * arrays)
+
 
 def state_space(env: Racetrack, collision: str = "first-hit") -> StateSpace:
     """The reachable state space of ``env`` (cached per environment and collision rule)."""

@@ -52,8 +52,9 @@ def start_grp_curves(env, train_params, learner, n_seeds: int, episodes: int, ke
 
 
 def final_evaluation(
-    run, job, folder: Path, plan: list[dict], carry, engine: str = "exact", diverged_seeds=()
-) -> dict:
+    run, job, folder: Path, plan: list[dict], carry, engine: str = "exact", diverged_seeds=(),
+    with_optimal: bool = True, progress=None,
+) -> dict:  # fmt: skip
     """The best snapshot (primary metric; ties broken by initial GRP, then by global GRP)
     of the seeds that did not diverge, described; ``row`` is its results-table row."""
     env, params, cfg = run.env, run.env_params, job.config
@@ -95,6 +96,8 @@ def final_evaluation(
             curves["q_abs_max"].append(arrays["rec_q_abs_max"])
         if step.get("point"):
             continue
+        if progress is not None and i and i % max(1, len(plan) // 10) == 0:
+            progress(f"final evaluation: snapshot {i + 1} of {len(plan)}")
         leaves = [arrays[f"param{j:03d}"] for j in range(treedef.num_leaves)]
         for s in healthy:
             policy = template.replace(params=jax.tree.unflatten(treedef, [x[s] for x in leaves]))
@@ -118,8 +121,9 @@ def final_evaluation(
     global_of = lambda r: _values(env, params, r["policy"], free, jnp.zeros_like(free), engine, key)
     described = [(global_of(r), r) for r in tied]  # a tie (all at 0, say): the best global GRP
     (g_grp, g_ret, _), best = max(described, key=lambda x: float(np.mean(x[0][0])))
-    optimal = dsmc.optimal(env, params)
-    optimal_initial = float(np.asarray(optimal.grp_at(orig, orig_vel)).mean())
+    optimal_initial = float("nan")
+    if with_optimal:
+        optimal_initial = float(np.asarray(dsmc.optimal(env, params).grp_at(orig, orig_vel)).mean())
     height, width = env.track.shape
     global_grp = np.full(height * width, np.nan)
     global_ret = np.full(height * width, np.nan)

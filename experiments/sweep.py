@@ -30,6 +30,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+import dsmc
 from agents.dqn import DQNConfig
 from agents.ppo import PPOConfig
 from dsmc.esr import Run, RunConfig, diverged, replay_memory
@@ -37,7 +38,7 @@ from dsmc.stages import StageConfig
 from experiments import results
 from experiments.evaluate import final_evaluation
 from experiments.report import ReportError, build_report
-from racetrack_jax import TrackError, load_track
+from racetrack_jax import Racetrack, TrackError, load_track
 
 RUN_KEYS = {"episodes", "seeds", "snapshot_every", "random_start", "max_steps", "collision", "on_divergence"}
 STAGE_KEYS = {f.name for f in dataclasses.fields(StageConfig)}
@@ -397,9 +398,12 @@ def run_job(job: Job, out: Path, final_eval: str = "exact", label: str = "") -> 
     progress.log_line(
         f"final evaluation ({final_eval}) of {sum(1 for s in plan if not s.get('point'))} snapshots x {job.config.seeds} seeds"
     )
+    # the optimal values need the exact state space: skipped (NaN) where it cannot fit
+    with_optimal = final_eval == "exact" or dsmc.state_space_bytes(run.env) < 0.4 * physical_memory()
     summary = final_evaluation(
-        run, job, folder, plan, carry, engine=final_eval, diverged_seeds=sorted(marked)
-    )
+        run, job, folder, plan, carry, engine=final_eval, diverged_seeds=sorted(marked),
+        with_optimal=with_optimal, progress=progress.log_line,
+    )  # fmt: skip
     row = summary["row"]
     progress.log_line(f"done: initial GRP {row['initial_grp']:.3f}, global GRP {row['global_grp']:.3f}")
     summary["train_seconds_this_process"] = time.perf_counter() - started
@@ -560,36 +564,50 @@ def physical_memory() -> int:
     return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
 
 
-def check_memory(jobs: list[Job], memory: list[float]) -> None:
-    """Refuse a grid with a run whose replay cannot fit this machine's memory: the buffers
-    and, at a checkpoint, a host copy of their filled part (twice the replay) must fit in
-    80% of it. Runs run one at a time, so the largest run counts."""
+def space_memory(job: Job, final_eval: str) -> float:
+    """Bytes of the exact state space a run builds: ESR's stages and pseudo tables live on
+    it, and so does the exact final evaluation; 0 where the run needs none."""
+    if not job.config.stage.staged and final_eval != "exact":
+        return 0.0
+    return float(dsmc.state_space_bytes(Racetrack(load_track(job.config.map))))
+
+
+def check_memory(jobs: list[Job], replay: list[float], space: list[float]) -> None:
+    """Refuse, before the first episode, a grid with a run that cannot fit this machine's
+    memory: its replay buffers, at a checkpoint a host copy of their filled part (twice the
+    replay), and the exact state space must fit in 80% of it. Runs run one at a time (per
+    process), so the largest run counts."""
     limit = 0.8 * physical_memory()
-    for job, need in zip(jobs, memory, strict=True):
-        if 2 * need > limit:
+    for job, need, states in zip(jobs, replay, space, strict=True):
+        if 2 * need + states > limit:
+            fix = "set a smaller [dqn] capacity (a FIFO ring) or fewer seeds"
+            if states > limit / 2:
+                fix = "this map's exact state space is too large for ESR or --final-eval exact; use --final-eval smc with a plain method"
             raise SweepError(
                 f"run {job.slug} needs {need / 2**30:.1f} GiB of replay memory ({job.config.seeds} seeds; twice "
-                f"that at a checkpoint), more than this machine's {limit / 2**30:.1f} GiB allow: set a smaller "
-                "[dqn] capacity (a FIFO ring) or fewer seeds"
+                f"that at a checkpoint) and {states / 2**30:.1f} GiB for the exact state space, more than this "
+                f"machine's {limit / 2**30:.1f} GiB allow: {fix}"
             )
 
 
-def print_estimate(jobs: list[Job], costs: list[tuple[float, float]], memory: list[float]) -> None:
-    print(
-        f"{'agent':<44} {'map':<16} {'seeds':>5} {'episodes':>9} {'replay GiB':>10} {'hours (low-high)':>17}"
-    )
-    for job, (low, high), need in zip(jobs, costs, memory, strict=True):
+def print_estimate(
+    jobs: list[Job], costs: list[tuple[float, float]], memory: list[float], space: list[float]
+) -> None:
+    head = f"{'agent':<44} {'map':<16} {'seeds':>5} {'episodes':>9} {'replay GiB':>10} {'states GiB':>10}"
+    print(f"{head} {'hours (low-high)':>17}")
+    for job, (low, high), need, states in zip(jobs, costs, memory, space, strict=True):
         hours = f"{low / 3600:.2f}-{high / 3600:.2f}"
         print(
             f"{job.agent:<44} {job.map:<16} {job.config.seeds:>5} {job.config.episodes:>9} "
-            f"{need / 2**30:>10.2f} {hours:>17}"
+            f"{need / 2**30:>10.2f} {states / 2**30:>10.2f} {hours:>17}"
         )
-    print(
-        f"replay memory of the largest run: {max(memory) / 2**30:.2f} GiB (machine: {physical_memory() / 2**30:.1f} GiB)"
-    )
     low, high = (sum(c[i] for c in costs) / 3600 for i in (0, 1))
     print(f"{len(jobs)} runs, estimated {low:.1f} to {high:.1f} hours in total on this machine")
     print("(low: episodes as short as when training starts; high: every episode lasts max_steps)")
+    largest = max(2 * m + x for m, x in zip(memory, space, strict=True))
+    print(
+        f"memory of the largest run: {largest / 2**30:.2f} GiB (machine: {physical_memory() / 2**30:.1f} GiB)"
+    )
 
 
 # --- the command -----------------------------------------------------------------------------
@@ -681,9 +699,10 @@ def main(argv=None) -> int:
             "jobs": {j.slug: job_record(j) for j in jobs},
         }
         memory = [replay_memory(j.config) for j in jobs]
-        check_memory(jobs, memory)
+        space = [space_memory(j, args.final_eval) for j in jobs]
+        check_memory(jobs, memory, space)
         if args.dry_run:
-            print_estimate(jobs, estimate(jobs), memory)
+            print_estimate(jobs, estimate(jobs), memory, space)
             return 0
         check_out(args.out)
         with FolderLock(args.out):

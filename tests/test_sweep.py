@@ -196,7 +196,8 @@ def test_dry_run_prints_the_grid_and_a_measured_estimate(tmp_path):
     assert any(line.startswith("DQN") and "barto-small" in line for line in lines)
     low, high = map(float, re.search(r"estimated ([\d.]+) to ([\d.]+) hours", result.stdout).groups())
     assert lines[0].split()[-3:] == ["GiB", "hours", "(low-high)"]  # replay memory per run
-    assert re.search(r"replay memory of the largest run: [\d.]+ GiB", result.stdout)
+    assert re.search(r"memory of the largest run: [\d.]+ GiB", result.stdout)
+    assert lines[0].split()[-4:-2] == ["states", "GiB"]  # the exact state space's memory
     assert 0 <= low <= high
     assert not (tmp_path / "o").exists()  # a dry run writes nothing
 
@@ -441,3 +442,21 @@ def test_missing_call_files_are_found_at_resume(tmp_path):
     (run / "call-0001.npz").unlink()
     with pytest.raises(sweep.SweepError, match=r"call-0001.npz is missing; run again with --restart-run"):
         sweep.run_job(job, out)
+
+
+def test_a_map_whose_exact_state_space_cannot_fit_is_refused_before_training(tmp_path):
+    rows = ["x" * 400] + ["s" + "." * 398 + "g" for _ in range(398)] + ["x" * 400]
+    track = tmp_path / "huge.track"
+    track.write_text("dim: 400 400\n" + "\n".join(rows) + "\n")
+    maps = f'[[maps]]\nname = "{track}"\nnoise = 0.1\n'
+    preset = tmp_path / "huge.toml"
+    text = TINY.read_text()
+    preset.write_text(text.split("[[maps]]")[0] + maps + "[stage]" + text.split("[stage]")[1])
+    result = _sweep("--preset", str(preset), "--out", str(tmp_path / "o"), timeout=120)
+    assert result.returncode == 2, result.stderr[-2000:]
+    assert re.search(
+        r"GiB for the exact state space, more than this machine's [\d.]+ GiB allow", result.stderr
+    )
+    assert not list((tmp_path / "o").glob("*/config.json"))
+    plain = [j for j in sweep.build_jobs(sweep.load_preset(str(preset))) if not j.config.stage.staged]
+    assert sweep.space_memory(plain[0], "smc") == 0 and sweep.space_memory(plain[0], "exact") > 2**34
