@@ -31,9 +31,13 @@ class DQNConfig:
     that overwrites its oldest transitions. ``per_refresh``: after each update, set the
     sampled transitions' priorities to their new TD errors (Schaul et al.); the thesis's
     Algorithm 3 sets a priority once, when the transition is stored (lines 7-8), so it is
-    off by default. ``cap_terminal``: treat the step-cap transition as terminal (no
-    bootstrap); by default it bootstraps, since the state holds no time and the cap is no
-    terminal state of the MDP (section 2.4)."""
+    off by default. ``cap_terminal`` (default on): the step-cap transition is terminal (target
+    r = 0, no bootstrap), as the thesis has it: the agent "earns a reward of 0, and the
+    episode ends" (section 2.4) and Algorithm 2's target bootstraps only from non-terminal
+    states. Off, it bootstraps (the state holds no time, so the cap is no state of the
+    MDP); measured on hansen-bigger, the bootstrapped cap let standing still (a self-loop
+    whose target is gamma max Q of itself) keep half of all episodes at the cap for
+    100,000 episodes, the terminal one ended that within 55,000 (docs/esr-hansen.md)."""
 
     lr: float = 8e-4
     batch_size: int = 512
@@ -47,7 +51,7 @@ class DQNConfig:
     replay: str = "uniform"
     capacity: int | None = None
     per_refresh: bool = False
-    cap_terminal: bool = False
+    cap_terminal: bool = True
     per_alpha: float = 1.0
     per_eps: float = 1e-6
     beta_start: float = 0.4

@@ -34,11 +34,15 @@ class StageConfig:
     (DQN / PPO). ``evaluation``: ``smc`` or ``exact``.
 
     Two readings of the thesis where its text allows both:
-    ``eidp_share``: ``psi`` (default) normalises p(J) within the original and within the
-    pseudo regions, so pseudo states get exactly the share psi; ``joint`` computes p(J) as in
-    EID over all regions together and then scales by 1 - psi or psi (section 5.2's "compute
-    p(J) ... as in the EID algorithm, and then scale each p(J) with regard to psi"), which
-    gives the many pseudo regions most of the mass. ``candidates`` (random strategy):
+    ``eidp_share``: ``joint`` (default) computes p(J) as in EID over all regions together
+    and then scales it by 1 - psi or psi, as section 5.2 writes ("we compute the sampling
+    probability p(J_i) of each region J_i ... as in the EID algorithm, and then scale each
+    p(J_i) with regard to psi"), renormalised; the many pseudo regions then get most of the
+    mass (about 0.98 of the starts on hansen-bigger, where B = 292 pseudo states stand
+    beside 6 start cells). ``psi`` normalises p(J) within the original and within the pseudo
+    regions, so that pseudo states get exactly the share psi (0.2 while E(J_O) = 0): a
+    reading the text does not state, and one under which hansen-bigger's pseudo states
+    never reached the goal in 100,000 episodes (docs/esr-hansen.md). ``candidates`` (random strategy):
     ``set`` (default) holds each visited state once, as Algorithm 7 line 1 and section 5.2
     say ("initialize set of candidates C", "add it to the set"), so a state's chance to be
     picked does not grow with its visits; ``multiset`` keeps one entry per kept visit.
@@ -61,7 +65,7 @@ class StageConfig:
     eps: float | None = None
     kappa: float = 0.05
     evaluation: str = "smc"
-    eidp_share: str = "psi"
+    eidp_share: str = "joint"
     candidates: str = "set"
 
     def __post_init__(self):
@@ -155,7 +159,7 @@ def eid_probs(e: jax.Array, beta: jax.Array, eps_p: float, valid: jax.Array | No
     return weight / jnp.maximum(weight.sum(), 1e-30)
 
 
-def eidp_probs(e_orig, beta_orig, e_pseudo, valid_pseudo, psi, eps_p, share: str = "psi") -> jax.Array:
+def eidp_probs(e_orig, beta_orig, e_pseudo, valid_pseudo, psi, eps_p, share: str = "joint") -> jax.Array:
     """p'(J) = (1 - psi) p(J) on original, psi p(J) on pseudo regions (section 5.2); all
     mass on the originals while there are no pseudo states. ``share``: ``psi``: p within
     each group (the pseudo share is psi); ``joint``: p over all regions together, then

@@ -63,7 +63,15 @@ def test_schedule_first_evaluation_after_w_then_every_l_and_selection_every_u():
 
 
 def test_eidp_pseudo_start_share_follows_psi():
-    run = _run(episodes=1000, method="eidp", strategy="random", limit="single", psi_min=0.3, psi_max=0.3)
+    run = _run(
+        episodes=1000,
+        method="eidp",
+        strategy="random",
+        limit="single",
+        psi_min=0.3,
+        psi_max=0.3,
+        eidp_share="psi",
+    )
     carry, out = _execute(run)
     shares, psis = [], []
     psi = out[1][2]["psi"]  # after the stage point at W
@@ -78,6 +86,11 @@ def test_eidp_pseudo_start_share_follows_psi():
     assert np.abs(shares - psis).max() < 0.2
     pre = out[0][1]["region"]
     assert (pre < run.n_orig).all()  # no pseudo start before the first selection
+    # the joint reading (the default) gives the many pseudo regions most of the starts
+    joint = _run(episodes=400, method="eidp", strategy="random", limit="single", psi_min=0.3, psi_max=0.3)
+    _, out = _execute(joint)
+    share = np.mean([(r["region"] >= joint.n_orig).mean() for _, r, _, _ in out[2:]])
+    assert share > 0.6, share
 
 
 def test_pseudo_states_spread_from_a_far_start():

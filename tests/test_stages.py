@@ -25,9 +25,13 @@ def test_formulas():
     w = np.array([1.2 * 0.5, 0.7 * 0.25, 0.2 * 0.25])
     np.testing.assert_allclose(p, w / w.sum(), rtol=1e-6)
     valid = jnp.array([True, False])
-    pp = eidp_probs(e, beta, jnp.array([0.2, 0.9]), valid, 0.3, 0.2)
+    pp = eidp_probs(e, beta, jnp.array([0.2, 0.9]), valid, 0.3, 0.2, share="psi")
     np.testing.assert_allclose(pp[:3], 0.7 * w / w.sum(), rtol=1e-6)
     np.testing.assert_allclose(pp[3:], [0.3, 0.0], rtol=1e-6)
+    # joint: p over all regions as in EID (the pseudo region's beta is 1), then scaled by psi
+    joint = eidp_probs(e, beta, jnp.array([0.2, 0.9]), valid, 0.3, 0.2)
+    both = np.array([*(0.7 * w), 0.3 * (1 - 0.2 + 0.2) * 1.0, 0.0])
+    np.testing.assert_allclose(joint, both / both.sum(), rtol=1e-6)
     # no pseudo states yet: everything on the originals
     np.testing.assert_allclose(
         eidp_probs(e, beta, jnp.zeros(2), jnp.zeros(2, bool), 0.3, 0.2)[:3], w / w.sum(), rtol=1e-6

@@ -184,6 +184,22 @@ def test_ray_executor_on_a_local_cluster(tmp_path):
             assert process["ray_node"] and process["ray_worker"] and process["pid"] != os.getpid()
         again = _sweep(*on_ray)
         assert again.returncode == 0 and _rows(out / "results.csv") == rows  # finished runs are skipped
+        jobs = _sweep(
+            "--preset",
+            str(TINY),
+            "--out",
+            str(tmp_path / "jobs"),
+            "--no-report",
+            "--episodes",
+            "200",
+            "--jobs",
+            "2",
+        )
+        assert jobs.returncode == 0 and _rows(tmp_path / "jobs" / "results.csv") == rows  # --jobs 2: the same
+        pids = {
+            json.loads(p.read_text())["process"]["pid"] for p in (tmp_path / "jobs").glob("*/summary.json")
+        }
+        assert len(pids) == 2  # each run in its own process
     finally:
         ray.shutdown()
 
@@ -460,3 +476,20 @@ def test_a_map_whose_exact_state_space_cannot_fit_is_refused_before_training(tmp
     assert not list((tmp_path / "o").glob("*/config.json"))
     plain = [j for j in sweep.build_jobs(sweep.load_preset(str(preset))) if not j.config.stage.staged]
     assert sweep.space_memory(plain[0], "smc") == 0 and sweep.space_memory(plain[0], "exact") > 2**34
+
+
+def test_ctrl_c_stops_with_one_line(tmp_path):
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    out = tmp_path / "interrupted"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "experiments.sweep", "--preset", str(TINY), "--no-report", "--out", str(out)],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    deadline = time.time() + 300
+    while time.time() < deadline and not list(out.glob("DQN*/call-0000.npz")):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == 130, stderr[-2000:]
+    assert stderr.strip().splitlines()[-1].startswith("stopped: run the same command again to resume")
+    assert "Traceback" not in stderr
