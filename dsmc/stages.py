@@ -41,8 +41,8 @@ class StageConfig:
     mass (about 0.98 of the starts on hansen-bigger, where B = 292 pseudo states stand
     beside 6 start cells). ``psi`` normalises p(J) within the original and within the pseudo
     regions, so that pseudo states get exactly the share psi (0.2 while E(J_O) = 0): a
-    reading the text does not state, and one under which hansen-bigger's pseudo states
-    never reached the goal in 100,000 episodes (docs/esr-hansen.md). ``candidates`` (random strategy):
+    reading the text does not state, and one that learned hansen-bigger far later
+    (docs/esr-hansen.md). ``candidates`` (random strategy):
     ``set`` (default) holds each visited state once, as Algorithm 7 line 1 and section 5.2
     say ("initialize set of candidates C", "add it to the set"), so a state's chance to be
     picked does not grow with its visits; ``multiset`` keeps one entry per kept visit.

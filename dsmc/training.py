@@ -1,5 +1,5 @@
 """The block-compiled, seed-vmapped training loop that drives any learner, with or without
-DSMC evaluation stages (``shared/spec/design-notes.md``).
+DSMC evaluation stages.
 
 All seeds advance one environment step together. A *block* ends when every seed has
 finished ``n`` episodes; a seed that is done for the block is masked (its state stays)

@@ -117,6 +117,8 @@ def final_evaluation(
     metric = "grp" if cfg.stage.prop == "grp" else "ret"
     top = max((r[metric], r["grp"]) for r in scores)
     tied = [r for r in scores if (r[metric], r["grp"]) == top]
+    if engine == "smc":  # a statistical global evaluation per tied snapshot: the latest 10
+        tied = sorted(tied, key=lambda r: r["episode"])[-10:]
     free = jnp.asarray(env.track.free_cells)
     global_of = lambda r: _values(env, params, r["policy"], free, jnp.zeros_like(free), engine, key)
     described = [(global_of(r), r) for r in tied]  # a tie (all at 0, say): the best global GRP

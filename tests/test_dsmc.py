@@ -148,13 +148,13 @@ def test_evaluate_is_deterministic_and_keys_are_independent():
 def test_return_metric_sample_size_and_given_states():
     env = Racetrack(load_track("barto-small"))
     params = EnvParams(noise_prob=0.1)
-    pos, vel = dsmc.given_states(env, [[11, 5], [8, 10]], [[0, 0], [-1, 1]])
+    pos, vel = dsmc.given_states(env, [[6, 5], [8, 10]], [[0, 0], [-1, 1]])
     result = dsmc.evaluate(env, params, _fixed_policy, pos, vel, jax.random.key(0), eps=4, metric="return")
     assert result.runs == 1660 and abs(result.half_width - 4) < 0.01
     with pytest.raises(ValueError, match="metric must be one of"):
         dsmc.evaluate(env, params, _fixed_policy, pos, vel, jax.random.key(0), metric="grd")
     with pytest.raises(ValueError, match="exceeds the speed bound"):
-        dsmc.given_states(env, [[11, 5]], [[0, 30]])
+        dsmc.given_states(env, [[6, 5]], [[0, 30]])
 
 
 class _MLP(nn.Module):
