@@ -1,5 +1,5 @@
 """DQN (thesis Algorithm 2) and DQN with proportional prioritized replay (Algorithm 3), as
-pure functions of an explicit per-seed state; ``dsmc.training`` drives them in blocks."""
+pure functions of an explicit per-seed state; ``agents.loop`` drives them."""
 
 from __future__ import annotations
 
@@ -48,7 +48,7 @@ class DQNConfig:
     eps_decay: float = 0.999
     eps_end: float = 0.05
     hidden: tuple[int, ...] = (64, 64)
-    replay: str = "uniform"
+    replay: str | None = None  # None: "uniform" (a run sets it from its learner and method)
     capacity: int | None = None
     per_refresh: bool = False
     cap_terminal: bool = True
@@ -58,7 +58,7 @@ class DQNConfig:
     scale_inputs: bool = False  # the thesis's raw features; scaling measured no better
 
     def __post_init__(self):
-        if self.replay not in REPLAY_MODES:
+        if self.replay is not None and self.replay not in REPLAY_MODES:
             raise ValueError(f"replay must be one of {REPLAY_MODES}, got {self.replay!r}")
         for name in ("lr", "batch_size", "update_every"):
             if not getattr(self, name) > 0:
@@ -100,6 +100,8 @@ class DQN:
     """``learner = DQN(env, env_params, config, total_episodes)``; methods are pure."""
 
     def __init__(self, env: Racetrack, env_params: EnvParams, config: DQNConfig, total_episodes: int):
+        if config.replay is None:
+            config = dataclasses.replace(config, replay="uniform")
         self.env, self.env_params, self.config = env, env_params, config
         self.total_episodes = total_episodes
         self.update_every = config.update_every
@@ -109,7 +111,8 @@ class DQN:
         )
         self.optimizer = optax.adam(config.lr)
         height, width = env.track.shape
-        # positions and velocities fit int8 when the map does (velocities stay within its side)
+        # the int8 bound: a position lies in [0, side) and a velocity within +-max_speed; the
+        # margin keeps pos + vel (the next position rebuilt before its collision check) in range
         self.state_dtype = jnp.int8 if max(height, width) + env.max_speed + 2 < 127 else jnp.int16
         most = total_episodes * int(env_params.max_steps)  # every transition the run can produce
         self.capacity = max(min(config.capacity or MAX_CAPACITY, most), config.batch_size)

@@ -32,10 +32,8 @@ def input_scale(env: Racetrack) -> tuple[float, ...]:
     """Fixed observation scaling for a track (``scale_inputs``: off for DQN, on for PPO): positions
     and goal offsets by the map's size, velocities by the speed bound, wall distances by the
     longest side, so that every input lies in [-1, 1]; a constant, so the network is the
-    same function class of the state. ``python -m experiments.bench scaling`` measures its
-    effect: on barto-small (4 seeds, 3,000 episodes) the best exact start GRP had median
-    0.87 scaled vs 0.92 unscaled, so DQN keeps the thesis's raw features; PPO learned
-    clearly worse without it (``agents.ppo.PPOConfig``)."""
+    same function class of the state. DQN learned no better with it, PPO clearly worse
+    without it (``python -m experiments.scaling``; figures in docs/measurements.md)."""
     height, width = env.track.shape
     side, speed = float(max(height, width)), float(env.max_speed + 1)
     return tuple(

@@ -1,6 +1,6 @@
 """PPO, single environment (thesis Algorithm 4): every K steps, M epochs of clipped
 policy-gradient and critic steps on those K transitions, with GAE advantages; separate
-actor and critic networks and optimizers. Driven by ``dsmc.training`` like DQN."""
+actor and critic networks and optimizers. Driven by ``agents.loop`` like DQN."""
 
 from __future__ import annotations
 
@@ -33,9 +33,7 @@ class PPOConfig:
     gamma: float = 0.99
     entropy: float = 1e-3
     hidden: tuple[int, ...] = (64, 64)
-    # PPO needs it: in the learning test's setting (4 seeds) the late returns were
-    # 4 / -6 / 15 / 27 scaled vs 0 / -3 / -19 / -18 with raw features
-    scale_inputs: bool = True
+    scale_inputs: bool = True  # PPO learned clearly worse on raw features (docs/measurements.md)
 
     def __post_init__(self):
         for name in ("actor_lr", "critic_lr", "update_every", "epochs", "clip"):

@@ -14,9 +14,9 @@ The sum tree is our own (about 60 lines), with fan-out 8: a million leaves need 
 instead of 20, each level reads one block of 8 siblings, and the inner nodes take 1/7 of
 the leaves' memory instead of as much again. Every inner node is recomputed from its
 children on each write: the totals cannot drift.
-flashbax 0.1.3's prioritised flat buffer was checked (``python -m experiments.bench
-replay``): it is correct by its own rule (a new item gets the running maximum priority),
-but the thesis stores each new transition with a priority the caller computes (the TD
+Why not flashbax's prioritised flat buffer (``python -m experiments.bench replay`` times
+both; docs/measurements.md): it is correct by its own rule (a new item gets the running
+maximum priority, tests/test_flashbax.py), but the thesis stores each new transition with a priority the caller computes (the TD
 error for DQNPR, the start region's evaluation for EPR), which costs flashbax a second
 priority write per step, and its flat buffer pairs consecutive adds into transitions (our
 start-anywhere episodes need explicit next states).

@@ -1,6 +1,6 @@
 """Draws from uniforms that the caller supplies.
 
-The training loop (``dsmc.training``) draws all the randomness of K environment steps of a
+The training loop (``agents.loop``) draws all the randomness of K environment steps of a
 seed in one PRNG call and hands each consumer its uniforms in [0, 1): on CPU every threefry
 call is a rolled loop of many small kernels, and one call per use per step (epsilon test,
 random action, noise, start region, candidate coin) cost more than the environment step.

@@ -1,5 +1,7 @@
 """Deep statistical model checking of Racetrack policies: batched statistical evaluation,
-exact values of the induced Markov chain, and optimal values (thesis sections 4.2-4.3)."""
+exact values of the induced Markov chain, and optimal values (thesis sections 4.2-4.3).
+On ``racetrack_jax`` only; ESR, on top of ``agents``, is the subpackage ``dsmc.esr`` (not
+imported here), and the heatmaps (matplotlib) are ``dsmc.heatmap``."""
 
 from dsmc.bounds import hoeffding_half_width, sample_size, wilson_interval
 from dsmc.exact import (
@@ -12,7 +14,6 @@ from dsmc.exact import (
     state_space,
     state_space_bytes,
 )
-from dsmc.heatmap import cell_map, save_heatmap
 from dsmc.policies import (
     FunctionPolicy,
     GreedyPolicy,
@@ -36,9 +37,7 @@ __all__ = [
     "exact",
     "free_states",
     "given_states",
-    "cell_map",
     "greedy_q_policy",
-    "save_heatmap",
     "hoeffding_half_width",
     "optimal",
     "policy_values",

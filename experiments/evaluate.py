@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import dsmc
+from agents.loop import RECORDS
 from experiments import results
 
 
@@ -29,26 +30,32 @@ def seed_policy(learner, learner_states, seed: int):
     return learner.policy(jax.tree.map(lambda x: x[seed], learner_states))
 
 
-def start_grp_curves(env, train_params, learner, n_seeds: int, episodes: int, key, interval: int = 100):
-    """Train ``n_seeds`` seeds on the task of ``train_params`` and, after every ``interval``
-    episodes, evaluate each seed's greedy policy exactly from the start cells (the same
-    noise and step cap, start cells only). Returns curves float[S, episodes // interval],
-    the final carry and the records; the thesis keeps each seed's best: ``curves.max(1)``."""
-    from dsmc.training import Trainer, default_starts, run_blocks
+def start_grp_curves(config, key):
+    """Train ``config`` (a ``dsmc.esr.RunConfig``) and evaluate each seed's greedy policy
+    exactly from the start cells (same noise and step cap) at every snapshot. Returns
+    curves float[S, snapshots], every seed's final state and the per-episode records
+    [S, episodes]; the thesis keeps each seed's best: ``curves.max(1)``."""
+    from dsmc.esr import Run
 
-    eval_params = train_params.replace(random_start=False)
-    trainer = Trainer(env, train_params, learner)
-    carry = trainer.init(key, n_seeds, default_starts(env, train_params))
-    pos, vel = dsmc.start_states(env)
-    curves = np.zeros((n_seeds, episodes // interval))
+    run = Run(config)
+    state = run.init(key)
+    eval_params = run.env_params.replace(random_start=False)
+    pos, vel = dsmc.start_states(run.env)
+    template = seed_policy(run.learner, state.loop.learner, 0)
+    treedef = jax.tree.structure(template.params)
+    curves, records = [], []
 
-    def on_block(b, carry, records):
-        for s in range(n_seeds):
-            policy = seed_policy(learner, carry.learner, s)
-            curves[s, b] = float(dsmc.exact(env, eval_params, policy).grp_at(pos, vel).mean())
+    def on_call(index, result, state):
+        grp = []
+        for s in range(config.seeds):
+            policy = template.replace(params=jax.tree.unflatten(treedef, [p[s] for p in result.params]))
+            grp.append(float(dsmc.exact(run.env, eval_params, policy).grp_at(pos, vel).mean()))
+        curves.append(grp)
+        records.append(result.records)
 
-    carry, records = run_blocks(trainer, carry, episodes // interval, interval, on_block)
-    return curves, carry, records
+    run.run(state, on_call)
+    per_episode = {k: np.concatenate([np.concatenate(list(r[k]), -1) for r in records], -1) for k in RECORDS}
+    return np.array(curves).T, run.final(state), per_episode
 
 
 def final_evaluation(
@@ -70,32 +77,30 @@ def final_evaluation(
     scores, curves = [], {name: [] for name in names}
     pseudo_count = np.zeros((cfg.seeds, env.track.grid.size))
     key = jax.random.key(1)
+    work = [0, 0]  # useful and computed seed-steps of the whole run
     for i, step in enumerate(plan):
         with np.load(folder / f"call-{i:04d}.npz") as data:
             arrays = {k: data[k] for k in data.files}
-        if "rec_region" in arrays:
-            blocks = arrays["rec_discounted_return"]  # [blocks, S, L]
-            for b in range(blocks.shape[0]):
-                curves["episode"].append(step["end"] - (blocks.shape[0] - 1 - b) * run.block)
-                curves["mean_return"].append(blocks[b].mean(-1))
-                curves["pseudo_share"].append((arrays["rec_region"][b] >= run.n_orig).mean(-1))
-                if "rec_e_orig" in arrays:
-                    curves["e_orig"].append(arrays["rec_e_orig"][b].mean(-1))
-                    curves["psi"].append(arrays["rec_psi"][b])
-        if "stage_pseudo" in arrays:
-            for s, states in enumerate(arrays["stage_pseudo"]):
+        blocks = arrays["rec_discounted_return"]  # [blocks, S, L]
+        for b in range(blocks.shape[0]):
+            curves["episode"].append(step["start"] + (b + 1) * run.block)
+            curves["mean_return"].append(blocks[b].mean(-1))
+            curves["pseudo_share"].append((arrays["rec_region"][b] >= run.n_orig).mean(-1))
+            if "rec_e_orig" in arrays:  # NaN before W (no stage)
+                curves["e_orig"].append(arrays["rec_e_orig"][b].mean(-1))
+                curves["psi"].append(arrays["rec_psi"][b])
+        for j, episode in enumerate(arrays.get("stage_episode", ())):  # the call's U-stages
+            for seed, states in enumerate(arrays["stage_pseudo"][j]):
                 states = states[states >= 0]
-                np.add.at(pseudo_count[s], env.track.cell_index(run.space.pos[states]), 1)
-        if "stage_frontier_pseudo" in arrays:
-            curves["frontier_episode"].append(step["end"])
-            curves["frontier_pseudo"].append(arrays["stage_frontier_pseudo"])  # [S, 3]
-            curves["frontier_considered"].append(arrays["stage_frontier_considered"])
-        if "rec_loss" in arrays:
-            curves["call_episode"].append(step["end"])
-            curves["loss"].append(arrays["rec_loss"])
-            curves["q_abs_max"].append(arrays["rec_q_abs_max"])
-        if step.get("point"):
-            continue
+                np.add.at(pseudo_count[seed], env.track.cell_index(run.space.pos[states]), 1)
+            curves["frontier_episode"].append(int(episode))
+            curves["frontier_pseudo"].append(arrays["stage_frontier_pseudo"][j])  # [S, 3]
+            curves["frontier_considered"].append(arrays["stage_frontier_considered"][j])
+        curves["call_episode"].append(step["end"])
+        curves["loss"].append(arrays["rec_loss"])
+        curves["q_abs_max"].append(arrays["rec_q_abs_max"])
+        work[0] += int(arrays["useful_steps"])
+        work[1] += int(arrays["computed_steps"])
         if progress is not None and i and i % max(1, len(plan) // 10) == 0:
             progress(f"final evaluation: snapshot {i + 1} of {len(plan)}")
         leaves = [arrays[f"param{j:03d}"] for j in range(treedef.num_leaves)]
@@ -152,7 +157,7 @@ def final_evaluation(
         "agent": job.agent,
         "map": job.map,
         "noise": cfg.noise,
-        "learner": stage.learner,
+        "learner": cfg.learner,
         "method": stage.method,
         "prop": stage.prop,
         "strategy": stage.strategy or "",
@@ -174,7 +179,8 @@ def final_evaluation(
         "tied_snapshots": len(tied),
         "diverged_seeds": " ".join(str(s) for s in diverged_seeds),
         "collision": cfg.collision,
-        "per_refresh": bool(cfg.dqn.per_refresh) if stage.learner == "dqnpr" else "",
+        "per_refresh": bool(cfg.dqn.per_refresh) if cfg.learner == "dqnpr" else "",
+        "useful_fraction": work[0] / max(work[1], 1),
     }
     per_seed = {}
     for r in scores:
@@ -183,4 +189,5 @@ def final_evaluation(
         "row": row,
         "best_by_seed": {str(s): max(v) for s, v in per_seed.items()},
         "diverged_seeds": list(diverged_seeds),
+        "useful_fraction": row["useful_fraction"],
     }

@@ -33,8 +33,7 @@ import numpy as np
 import dsmc
 from agents.dqn import DQNConfig
 from agents.ppo import PPOConfig
-from dsmc.esr import Run, RunConfig, diverged, replay_memory
-from dsmc.stages import StageConfig
+from dsmc.esr import Run, RunConfig, StageConfig, diverged, replay_memory
 from experiments import results
 from experiments.evaluate import final_evaluation
 from experiments.report import ReportError, build_report
@@ -77,7 +76,7 @@ SECTIONS = {
     "dqn": _field_types(DQNConfig),
     "ppo": _field_types(PPOConfig),
 }
-AGENT_TYPES = {"name": "str", **SECTIONS["ppo"], **SECTIONS["dqn"], **SECTIONS["stage"]}
+AGENT_TYPES = {"name": "str", "learner": "str", **SECTIONS["ppo"], **SECTIONS["dqn"], **SECTIONS["stage"]}
 AGENT_TYPES.pop("replay")  # implied by learner and method
 SECTIONS["dqn"].pop("replay")
 MAP_TYPES = {"name": "str", "noise": "float"}
@@ -222,7 +221,7 @@ def build_jobs(
     jobs, names = [], set()
     for raw in preset["agents"]:
         for agent in _expand(raw):
-            unknown = set(agent) - {"name"} - STAGE_KEYS - DQN_KEYS - PPO_KEYS
+            unknown = set(agent) - {"name", "learner"} - STAGE_KEYS - DQN_KEYS - PPO_KEYS
             if unknown:
                 raise SweepError(f"agent {agent['name']!r}: unknown settings {sorted(unknown)}")
             if agent["name"] in names:
@@ -238,7 +237,10 @@ def build_jobs(
                 dqn = DQNConfig(**pick(DQN_KEYS, "dqn"))
                 ppo = PPOConfig(**pick(PPO_KEYS, "ppo"))
                 for map_name, noise in map_list:
-                    config = RunConfig(map=map_name, noise=noise, stage=stage, dqn=dqn, ppo=ppo, **base)
+                    config = RunConfig(
+                        map=map_name, noise=noise, learner=agent.get("learner", "dqn"), stage=stage, dqn=dqn,
+                        ppo=ppo, **base,
+                    )  # fmt: skip
                     jobs.append(Job(agent=agent["name"], map=map_name, config=config))
             except (TypeError, ValueError) as err:
                 raise SweepError(f"agent {agent['name']!r}: {err}") from err
@@ -341,33 +343,36 @@ def run_job(job: Job, out: Path, final_eval: str = "exact", label: str = "") -> 
     results.atomic_write_json(config_path, wanted)
     run = Run(job.config)
     plan = run.plan()
-    carry = run.init(jax.random.key(0))
-    done, marked = 0, {}
+    state = run.init(jax.random.key(0))
+    marked = {}
     checkpoint = folder / "checkpoint.npz"
     if checkpoint.exists():
         try:
-            carry, extra = results.load_checkpoint(checkpoint, carry)
+            full, extra = results.load_checkpoint(checkpoint, run.final(state))
+            state = run.resume(full, extra)
         except results.CorruptFileError as err:
             raise SweepError(f"{err}; {restart_hint(job)}") from None
         except (ValueError, KeyError) as err:  # the run code's own message: another run's state
             raise SweepError(f"{str(err).strip(chr(39))}; {restart_hint(job)}") from None
-        done = int(extra["calls"])
         marked = {int(s): int(c) for s, c in extra.get("marked", np.zeros((0, 2), np.int64))}
-        check_calls(folder, done, job)
+        check_calls(folder, state.emitted, job)
+    done = state.emitted
     progress = Progress(folder / "log.txt", label or job.slug, job.config.episodes)
     first = plan[done - 1]["end"] if done else 0
     started = time.perf_counter()
     progress.log_line(f"training from episode {first}" if done else "training")
-    for i in range(done, len(plan)):
-        carry, records, stage_records = run.call(carry, plan[i])
+    for i, result in run.calls(state):
+        records = result.records
         arrays = {f"rec_{k}": np.asarray(v) for k, v in records.items()}
-        arrays |= {f"stage_{k}": np.asarray(v) for k, v in stage_records.items()}
-        begin = plan[i - 1]["end"] if i else 0
+        arrays |= {f"stage_{k}": np.asarray(v) for k, v in result.selections.items()}
+        arrays["useful_steps"] = np.int64(result.useful_steps)
+        arrays["computed_steps"] = np.int64(result.computed_steps)
+        begin, end = plan[i]["start"], plan[i]["end"]
         for seed, what in diverged(records).items():
-            where = f"seed {seed} diverged in call {i} (episodes {begin}-{plan[i]['end']}): {what}"
+            where = f"seed {seed} diverged in call {i} (episodes {begin}-{end}): {what}"
             if job.config.on_divergence == "stop":
                 results.atomic_write_json(
-                    divergence, {"seed": seed, "call": i, "episodes": [begin, plan[i]["end"]], "what": what}
+                    divergence, {"seed": seed, "call": i, "episodes": [begin, end], "what": what}
                 )
                 progress.log_line(f"stopped: {where}")
                 raise SweepError(
@@ -377,27 +382,30 @@ def run_job(job: Job, out: Path, final_eval: str = "exact", label: str = "") -> 
             if seed not in marked:
                 marked[seed] = i
                 progress.log_line(f"marked: {where}")
-        params = jax.tree.leaves(run.learner.policy(carry.learner).params)
-        arrays |= {f"param{j:03d}": np.asarray(p) for j, p in enumerate(params)}
+        arrays |= {f"param{j:03d}": p for j, p in enumerate(result.params)}
         results.atomic_savez(folder / f"call-{i:04d}.npz", **arrays)
+        full, extra = run.checkpoint(state)
         results.save_checkpoint(
             checkpoint,
-            carry,
+            full,
             calls=np.int64(i + 1),
             marked=np.array(sorted(marked.items()), np.int64).reshape(-1, 2),
+            **extra,
         )
-        note = ""
-        if "rec_e_orig" in arrays:
-            note = f"E(J_O) {arrays['rec_e_orig'][-1].mean():.3f} psi {arrays['rec_psi'][-1].mean():.2f}"
-        if np.isfinite(arrays.get("stage_frontier_pseudo", np.nan)).any():  # min / 10th pct / median
-            low, p10, median = np.nanmin(arrays["stage_frontier_pseudo"], 0)
+        del full
+        note = f"useful {result.useful_fraction:.2f}"
+        if "rec_e_orig" in arrays and np.isfinite(arrays["rec_psi"][-1]).all():
+            note += f" E(J_O) {arrays['rec_e_orig'][-1].mean():.3f} psi {arrays['rec_psi'][-1].mean():.2f}"
+        if (
+            arrays.get("stage_frontier_pseudo", np.zeros(0)).size
+            and np.isfinite(arrays["stage_frontier_pseudo"]).any()
+        ):
+            low, p10, median = np.nanmin(arrays["stage_frontier_pseudo"][-1], 0)  # min / 10th pct / median
             note += f" pseudo frontier {low:.0f}/{p10:.0f}/{median:.0f}"
-        if "rec_loss" in arrays:
-            note += f" loss {arrays['rec_loss'].mean():.3g} max|Q| {arrays['rec_q_abs_max'].max():.3g}"
-        progress.update(plan[i]["end"], first, note)
-    progress.log_line(
-        f"final evaluation ({final_eval}) of {sum(1 for s in plan if not s.get('point'))} snapshots x {job.config.seeds} seeds"
-    )
+        note += f" loss {arrays['rec_loss'].mean():.3g} max|Q| {arrays['rec_q_abs_max'].max():.3g}"
+        progress.update(end, first, note)
+    carry = run.final(state)
+    progress.log_line(f"final evaluation ({final_eval}) of {len(plan)} snapshots x {job.config.seeds} seeds")
     # the optimal values need the exact state space: skipped (NaN) where it cannot fit
     with_optimal = final_eval == "exact" or dsmc.state_space_bytes(run.env) < 0.4 * physical_memory()
     summary = final_evaluation(
@@ -463,23 +471,51 @@ def run_on_ray(jobs: list[Job], out: Path, final_eval: str, address: str | None)
         ray.shutdown()
 
 
+def _die_with_parent(parent: int) -> None:
+    """Pool worker start-up: the kernel kills this worker when the sweep's process dies
+    (even by SIGKILL), so that no worker writes into a folder a resumed sweep has locked."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    if os.getppid() != parent:  # the parent died before prctl took effect
+        os._exit(1)
+
+
+def default_jobs(n_runs: int) -> int:
+    """Runs at once by default: one per CPU core on a CPU backend (a run keeps about one
+    core busy: 2 runs on 2 cores measured 1.3x the throughput of one), at most the number of
+    runs; 1 on an accelerator, whose memory one process takes."""
+    if jax.default_backend() != "cpu":
+        return 1
+    return max(1, min(os.cpu_count() or 1, n_runs))
+
+
 def run_local(jobs: list[Job], out: Path, final_eval: str, n_jobs: int) -> list[dict]:
     """The runs in this process (``n_jobs`` 1) or in a pool of ``n_jobs`` processes; results
     in job order either way."""
     labels = [f"[{k + 1}/{len(jobs)}] {job.agent} @ {job.map}" for k, job in enumerate(jobs)]
-    if n_jobs == 1:
+    n_jobs = min(n_jobs, len(jobs))
+    if n_jobs <= 1:
         return [run_job(job, out, final_eval, label) for job, label in zip(jobs, labels, strict=True)]
     context = multiprocessing.get_context("spawn")  # JAX holds threads: no fork
-    with concurrent.futures.ProcessPoolExecutor(max_workers=n_jobs, mp_context=context) as pool:
-        futures = [
-            pool.submit(run_job, job, out, final_eval, label) for job, label in zip(jobs, labels, strict=True)
-        ]
-        try:
-            return [f.result() for f in futures]
-        except BaseException:
-            for f in futures:
-                f.cancel()
-            raise
+    pool = concurrent.futures.ProcessPoolExecutor(
+        max_workers=n_jobs, mp_context=context, initializer=_die_with_parent, initargs=(os.getpid(),)
+    )
+    futures = [
+        pool.submit(run_job, job, out, final_eval, label) for job, label in zip(jobs, labels, strict=True)
+    ]
+    try:
+        rows = [f.result() for f in futures]
+    except BaseException:  # an error or Ctrl-C: stop the other runs now (they resume later)
+        workers = list(getattr(pool, "_processes", {}).values())
+        pool.shutdown(wait=False, cancel_futures=True)
+        for worker in workers:
+            worker.terminate()
+        raise
+    pool.shutdown()
+    return rows
 
 
 def collect_rows(out: Path, order: list[str]) -> list[dict]:
@@ -521,41 +557,29 @@ class FolderLock:
 
 # --- dry run ----------------------------------------------------------------------------------
 def estimate(jobs: list[Job]) -> list[tuple[float, float]]:
-    """(low, high) seconds per job, timed on this machine: one compiled block (and stage
-    point) of each distinct (learner, method, engine, map, seeds) gives the seconds per
-    environment step of all seeds; low assumes the whole run keeps the measured (early,
-    short) episode length, high assumes every episode runs to max_steps."""
+    """(low, high) seconds per job, timed on this machine: a compiled probe of two blocks
+    (with their stages) of each distinct (learner, method, engine, map, seeds) gives the
+    seconds per environment step of all seeds; low assumes the whole run keeps the
+    measured (early, short) episode length, high assumes every episode runs to max_steps."""
     measured = {}
     costs = []
     for job in jobs:
         cfg = job.config
-        key = (cfg.stage.learner, cfg.stage.method, cfg.stage.evaluation, cfg.map, cfg.seeds)
+        key = (cfg.learner, cfg.stage.method, cfg.stage.evaluation, cfg.map, cfg.seeds)
         if key not in measured:
             block = cfg.stage.interval
             stage = dataclasses.replace(cfg.stage, W=block, U=block)
             probe = Run(dataclasses.replace(cfg, episodes=2 * block, stage=stage, snapshot_every=block))
-            carry = probe.init(jax.random.key(0))
-            plan = probe.plan()
-            per_step, point = [], [0.0]
-            for k, step in enumerate(plan + plan):  # the second pass runs compiled code
-                before, t = int(carry.step), time.perf_counter()
-                carry, _, _ = probe.call(carry, step)
-                jax.block_until_ready(carry.step)
-                seconds = time.perf_counter() - t
-                if k >= len(plan):
-                    if step.get("point"):
-                        point.append(seconds)
-                    else:
-                        per_step.append((seconds, (int(carry.step) - before) / (step["blocks"] * block)))
-            seconds, length = min(per_step)
-            measured[key] = (seconds / (block * length), length, max(point))
-        step_s, length, point_s = measured[key]
-        n_points = (
-            0 if not cfg.stage.staged else 1 + max(cfg.episodes - cfg.stage.W, 0) // max(cfg.stage.U, 1)
-        )
-        low = cfg.episodes * length * step_s + n_points * point_s
-        high = cfg.episodes * cfg.max_steps * step_s + n_points * point_s
-        costs.append((low, high))
+            for _ in range(2):  # the second pass runs compiled code
+                state, started = probe.init(jax.random.key(0)), time.perf_counter()
+                results_ = [result for _, result in probe.calls(state)]
+                seconds = time.perf_counter() - started
+            useful = sum(r.useful_steps for r in results_)
+            computed = sum(r.computed_steps for r in results_)
+            length = useful / (cfg.seeds * 2 * block)  # steps per episode
+            measured[key] = (seconds / (computed / cfg.seeds), length)
+        step_s, length = measured[key]
+        costs.append((cfg.episodes * length * step_s, cfg.episodes * cfg.max_steps * step_s))
     return costs
 
 
@@ -648,7 +672,10 @@ def parse_args(argv):
         "--address", help="Ray cluster address (default: connect to a running cluster, 'auto')"
     )
     parser.add_argument(
-        "--jobs", type=int, default=1, help="local: runs at once, each in its own process (default 1)"
+        "--jobs",
+        type=int,
+        default=None,
+        help="local: runs at once, each in its own process (default: one per CPU core, 1 on an accelerator)",
     )
     parser.add_argument(
         "--restart-run",
@@ -666,7 +693,7 @@ def parse_args(argv):
         parser.error("--seeds must be at least 1")
     if args.episodes is not None and args.episodes < 1:
         parser.error("--episodes must be at least 1")
-    if args.jobs < 1:
+    if args.jobs is not None and args.jobs < 1:
         parser.error("--jobs must be at least 1")
     return args
 
@@ -756,7 +783,7 @@ def run_grid(args, jobs: list[Job], grid: dict) -> list[dict]:
         if args.executor == "ray":
             run_on_ray(jobs, args.out, args.final_eval, args.address)
         else:
-            run_local(jobs, args.out, args.final_eval, args.jobs)
+            run_local(jobs, args.out, args.final_eval, args.jobs or default_jobs(len(jobs)))
     finally:  # the finished runs are in the table even when a later one fails
         rows = collect_rows(args.out, order)
         if rows:

@@ -2,13 +2,13 @@ import json
 
 import pytest
 
-from experiments import bench
+from experiments.bench.__main__ import MEASUREMENTS, main, parse_args
 
 
-@pytest.mark.parametrize("name", sorted(bench.BENCHES))
+@pytest.mark.parametrize("name", sorted(MEASUREMENTS))
 def test_every_benchmark_parses_its_defaults(name):
-    args = bench.parse_args([name])
-    assert args.name == name and args.repeats >= 1 and args.w >= 0
+    args = parse_args([name])
+    assert args.name == name and args.repeats >= 1 and args.map == "maze"
 
 
 @pytest.mark.parametrize(
@@ -17,26 +17,27 @@ def test_every_benchmark_parses_its_defaults(name):
         ["nope"],
         ["env", "--batch", "0"],
         ["esr", "--w", "-1"],
+        ["esr", "--episodes", "150"],
         ["env", "--noise", "2"],
-        ["scaling", "--episodes", "150"],
         ["replay", "--log-capacity", "40"],
+        ["env", "--log-capacity", "12"],  # another measurement's option
     ],
 )
 def test_bad_arguments_exit_2(argv, capsys):
     with pytest.raises(SystemExit) as exc:
-        bench.parse_args(argv)
+        parse_args(argv)
     assert exc.value.code == 2
 
 
-def test_per_measurement_defaults():
-    assert bench.parse_args(["train"]).map == "maze"
-    args = bench.parse_args(["scaling"])
-    assert (args.map, args.noise, args.episodes, args.seeds) == ("barto-small", 0.1, 3000, 4)
-    assert bench.parse_args(["scaling", "--map", "maze"]).map == "maze"
-
-
 def test_replay_benchmark_writes_its_figures(tmp_path):
-    assert bench.main(["replay", "--log-capacity", "10", "--repeats", "1", "--out", str(tmp_path)]) == 0
+    assert main(["replay", "--log-capacity", "10", "--repeats", "1", "--out", str(tmp_path)]) == 0
     result = json.loads((tmp_path / "bench-replay.json").read_text())
     assert result["capacity"] == 1024 and result["ours_seconds_per_cycle"] > 0
-    assert "flashbax" in result or result["flashbax_new_item_gets_max_priority"] is True
+
+
+def test_scaling_experiment_refuses_a_bad_budget():
+    from experiments import scaling
+
+    with pytest.raises(SystemExit) as exc:
+        scaling.main(["--episodes", "150"])
+    assert exc.value.code == 2

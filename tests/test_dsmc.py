@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import dsmc
+from dsmc import heatmap
 from dsmc.exact import state_space
 from racetrack_jax import GOAL_REACHED, EnvParams, Racetrack, load_track
 from racetrack_jax.track import Track, compute_features, parse_track_text
@@ -216,9 +217,9 @@ def test_cell_map_and_heatmap(tmp_path):
     track = load_track("barto-small")
     pos = np.array([[11, 5], [11, 5], [8, 10]])
     values = np.array([1.0, 0.0, 0.5])
-    mean = dsmc.cell_map(track, pos, values)
+    mean = heatmap.cell_map(track, pos, values)
     assert mean[11, 5] == 0.5 and mean[8, 10] == 0.5 and np.isnan(mean[0, 0])
-    assert dsmc.cell_map(track, pos, values, reduce="sum")[11, 5] == 1.0
-    assert dsmc.cell_map(track, pos, values, reduce="max")[11, 5] == 1.0
-    out = dsmc.save_heatmap(track, mean, tmp_path / "grp.png", title="global GRP", label="GRP")
+    assert heatmap.cell_map(track, pos, values, reduce="sum")[11, 5] == 1.0
+    assert heatmap.cell_map(track, pos, values, reduce="max")[11, 5] == 1.0
+    out = heatmap.save_heatmap(track, mean, tmp_path / "grp.png", title="global GRP", label="GRP")
     assert out.stat().st_size > 1000

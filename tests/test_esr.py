@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from agents.dqn import DQNConfig
-from dsmc.esr import Run, RunConfig
-from dsmc.stages import Evaluator, StageConfig
+from dsmc.esr import Run, RunConfig, train
+from dsmc.esr.stages import Evaluator, StageConfig
 
 FAST_DQN = DQNConfig(eps_decay=0.99, capacity=1 << 16, batch_size=64)
 
@@ -27,39 +27,28 @@ def _run(map_name="barto-small", episodes=600, seeds=2, **stage):
     )
 
 
-def _execute(run, key=0):
-    carry = run.init(jax.random.key(key))
-    out = []
-    for step in run.plan():
-        carry, records, extra = run.call(carry, step)
-        out.append(
-            (
-                step,
-                jax.tree.map(np.asarray, records),
-                jax.tree.map(np.asarray, extra),
-                jax.tree.map(lambda x: x.copy(), carry),
-            )
-        )  # calls donate their carry
-    return carry, out
+def _execute(run, key=0, seeds=None):
+    """The run's final state (every seed) and its calls' results."""
+    state = run.init(jax.random.key(key), seeds)
+    out = list(run.calls(state))
+    return run.final(state), [result for _, result in out]
 
 
 def test_schedule_first_evaluation_after_w_then_every_l_and_selection_every_u():
     run = _run(episodes=1400, W=200, U=400, method="eidp", strategy="crash", limit="regions2")
     plan = run.plan()
-    assert [(c.get("point", False), c["end"], c.get("stages"), c.get("select")) for c in plan] == [
-        (False, 100, False, False),  # snapshots every 100 episodes
-        (False, 200, False, False),
-        (True, 200, None, None),  # W: the first evaluation and selection
-        *[(False, e, True, e in (600, 1000)) for e in range(300, 1401, 100)],  # L-stages; U at W + kU
-    ]
-    carry, out = _execute(run)
-    pre_carry = out[1][3]  # after the W pre-training episodes
-    assert (np.asarray(pre_carry.hook.psi) == 0).all() and (np.asarray(pre_carry.hook.e_orig) == 0).all()
-    assert "e_orig" not in out[1][1]
-    assert out[2][2]["psi"].shape == (2,) and (out[2][2]["psi"] >= 0.2).all()  # psi_min after the first stage
-    assert out[3][1]["e_orig"].shape == (1, 2, run.n_orig)  # an evaluation after every block of L
-    assert "pseudo" in out[6][2] and "pseudo" not in out[5][2]
-    assert int(carry.hook.sets[0]) == 3  # at W, W + U, W + 2U
+    assert [c["end"] for c in plan] == list(range(100, 1401, 100))  # snapshots every 100 episodes
+    final, out = _execute(run)
+    psi = np.concatenate([r.records["psi"] for r in out])  # [blocks, S]: after each block's stages
+    assert np.isnan(psi[0]).all()  # pre-training: no stage before W
+    assert (psi[1:] >= 0.2 - 1e-6).all()  # from W on after every block of L, psi_min at least
+    e_orig = np.concatenate([r.records["e_orig"] for r in out])
+    assert e_orig.shape == (14, 2, run.n_orig) and np.isfinite(e_orig[1:]).all()
+    selected = [(i, list(r.selections["episode"])) for i, r in enumerate(out) if len(r.selections["episode"])]
+    assert selected == [(1, [200]), (5, [600]), (9, [1000])]  # at W and W + kU, before the last episode
+    assert out[1].selections["pseudo"].shape == (1, 2, run.budget)
+    np.testing.assert_array_equal(np.asarray(final.observer.pseudo.sets), 3)
+    np.testing.assert_array_equal(np.asarray(final.episodes), 1400)
 
 
 def test_eidp_pseudo_start_share_follows_psi():
@@ -72,33 +61,28 @@ def test_eidp_pseudo_start_share_follows_psi():
         psi_max=0.3,
         eidp_share="psi",
     )
-    carry, out = _execute(run)
-    shares, psis = [], []
-    psi = out[1][2]["psi"]  # after the stage point at W
-    for _, records, _, _ in out[2:]:
-        for b in range(records["region"].shape[0]):
-            shares.append((records["region"][b] >= run.n_orig).mean(axis=1))
-            psis.append(psi)
-            psi = records["psi"][b]
-    shares, psis = np.array(shares), np.array(psis)
+    _, out = _execute(run)
+    region = np.concatenate([r.records["region"] for r in out])  # [blocks, S, L]
+    psi = np.concatenate([r.records["psi"] for r in out])
+    shares = (region[2:] >= run.n_orig).mean(-1)  # blocks after the stage point at W = 100
+    psis = psi[1:-1]  # the psi of the stage before each block
     assert (psis >= 0.3 - 1e-6).all() and (psis <= 0.7 + 1e-6).all()
     assert abs(shares.mean() - psis.mean()) < 0.03  # 1600 episodes: sd of the mean ~0.012
     assert np.abs(shares - psis).max() < 0.2
-    pre = out[0][1]["region"]
-    assert (pre < run.n_orig).all()  # no pseudo start before the first selection
+    assert (region[0] < run.n_orig).all()  # no pseudo start before the first selection
     # the joint reading (the default) gives the many pseudo regions most of the starts
     joint = _run(episodes=400, method="eidp", strategy="random", limit="single", psi_min=0.3, psi_max=0.3)
     _, out = _execute(joint)
-    share = np.mean([(r["region"] >= joint.n_orig).mean() for _, r, _, _ in out[2:]])
-    assert share > 0.6, share
+    region = np.concatenate([r.records["region"] for r in out])
+    assert (region[1:] >= joint.n_orig).mean() > 0.6
 
 
 def test_pseudo_states_spread_from_a_far_start():
     # river-deadend: the start line at the bottom, the goals at the top, 28 rows apart
     run = _run("river-deadend", episodes=600, seeds=1, method="eidp", strategy="random", limit="single", B=40)
-    carry, out = _execute(run)
+    final, out = _execute(run)
     space = run.space
-    picked = np.asarray(carry.hook.pseudo[0])
+    picked = np.asarray(final.observer.pseudo.states[0])
     picked = picked[picked >= 0]
     cells = {tuple(p) for p in space.pos[picked]}
     assert len(picked) == 40 and len(cells) == 40  # single cell: one per cell
@@ -111,16 +95,32 @@ def test_pseudo_states_spread_from_a_far_start():
 def test_reproducible_and_seeds_differ():
     run = _run(episodes=400, method="eid")
     (_, a), (_, b) = _execute(run, 3), _execute(run, 3)
-    for (_, ra, ea, _), (_, rb, eb, _) in zip(a, b, strict=True):
-        jax.tree.map(np.testing.assert_array_equal, (ra, ea), (rb, eb))
-    returns = np.concatenate([r["discounted_return"].reshape(-1, 2, 100) for _, r, _, _ in a if r], 0)
+    for ra, rb in zip(a, b, strict=True):
+        jax.tree.map(np.testing.assert_array_equal, (ra.records, ra.params), (rb.records, rb.params))
+    returns = np.concatenate([r.records["discounted_return"] for r in a])
     assert not np.array_equal(returns[:, 0], returns[:, 1])
+
+
+@pytest.mark.parametrize("method", ["none", "eidp"])
+def test_a_seed_does_not_depend_on_the_seeds_beside_it(method):
+    """Seed i of a 3-seed run is the 1-seed run of seed i: its first block is identical
+    (vmapped float reductions may make them part later), and no seed waits for another."""
+    stage = {"method": method} | ({"strategy": "random", "limit": "single"} if method == "eidp" else {})
+    run = _run(episodes=300, seeds=3, **stage)
+    _, together = _execute(run)
+    _, alone = _execute(run, seeds=[2])
+    for name in ("discounted_return", "length", "outcome", "region"):
+        np.testing.assert_array_equal(together[0].records[name][:, 2], alone[0].records[name][:, 0])
+    lengths = sum(int(r.records["length"].sum()) for r in together)
+    assert sum(r.useful_steps for r in together) == lengths  # every step taken is counted once
+    computed = sum(r.computed_steps for r in together)
+    assert lengths <= computed < lengths / 0.95, (lengths, computed)
 
 
 @pytest.mark.parametrize("prop", ["grp", "return"])
 def test_statistical_and_exact_engines_agree(prop):
     run = _run(method="eid", prop=prop, L=100)
-    lstate = jax.tree.map(lambda x: x[0], run.init(jax.random.key(1)).learner)
+    lstate = jax.tree.map(lambda x: x[0], run.init(jax.random.key(1)).loop.learner)
     policy = run.learner.policy(lstate)
     states = jnp.arange(0, run.space.size, max(1, run.space.size // 40))
     exact = Evaluator(
@@ -151,9 +151,10 @@ def test_seed_axis_sharded_over_two_host_devices_gives_the_same_run(tmp_path):
         "from test_esr import _run, _execute\n"
         "run = _run(episodes=300, method='eidp', strategy='value', limit='regions2', seeds=2)\n"
         "run.config = dataclasses.replace(run.config, shard_seeds=sys.argv[3] == '1')\n"
-        "carry, out = _execute(run)\n"
-        "assert len(carry.region.sharding.device_set) == (2 if sys.argv[3] == '1' else 1)\n"
-        "np.savez(sys.argv[1], *[r['discounted_return'] for _, r, _, _ in out if r], e=carry.hook.e_orig)\n"
+        "state = run.init(jax.random.key(0))\n"
+        "assert len(state.loop.episodes.sharding.device_set) == (2 if sys.argv[3] == '1' else 1)\n"
+        "out = [r for _, r in run.calls(state)]\n"
+        "np.savez(sys.argv[1], *[r.records['discounted_return'] for r in out], e=run.final(state).observer.e_orig)\n"
     )
     tests = str(Path(__file__).parent)
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
@@ -172,11 +173,10 @@ def test_seed_axis_sharded_over_two_host_devices_gives_the_same_run(tmp_path):
 
 
 def test_train_runs_a_whole_config_as_a_pure_function_of_its_key():
-    import agents
-
     config = _run(episodes=200, method="eid").config
-    carry, records = agents.train(config, jax.random.key(5))
-    again_carry, again = agents.train(config, jax.random.key(5))
+    final, records = train(config, jax.random.key(5))
+    _, again = train(config, jax.random.key(5))
     assert records["discounted_return"].shape == (2, 200)
     np.testing.assert_array_equal(records["discounted_return"], again["discounted_return"])
-    assert int(carry.episodes) == 200
+    np.testing.assert_array_equal(np.asarray(final.episodes), 200)
+    assert records["blocks"]["psi"].shape == (2, 2) and len(records["useful_fraction"]) == 2

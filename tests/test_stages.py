@@ -3,9 +3,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dsmc.exact import state_space
-from dsmc.pseudo import crash_scores, random_scores, select_states
-from dsmc.stages import (
+from dsmc.esr.pseudo import crash_scores, random_scores, select_states
+from dsmc.esr.stages import (
     StageConfig,
     eid_probs,
     eidp_probs,
@@ -15,6 +14,7 @@ from dsmc.stages import (
     psi_of,
     rescaled_return,
 )
+from dsmc.exact import state_space
 from racetrack_jax import Racetrack, load_track
 
 
@@ -53,7 +53,6 @@ def test_formulas():
 @pytest.mark.parametrize(
     "kwargs, message",
     [
-        ({"learner": "ppo", "method": "epr"}, "needs a replay buffer"),
         ({"method": "eid", "strategy": "random", "limit": "single"}, "does not restart"),
         ({"method": "eidp", "limit": "single"}, "needs strategy"),
         ({"method": "eidp", "strategy": "random"}, "needs limit"),
@@ -72,11 +71,11 @@ def test_impossible_configs_are_rejected(kwargs, message):
 def test_defaults_follow_appendix_a():
     g = StageConfig(method="eidp", strategy="crash", limit="max")
     r = StageConfig(method="eidp", prop="return", strategy="crash", limit="max")
-    assert (g.W, g.interval, g.U, g.error, g.kappa, g.eps_p, g.crash_n, g.psi_lower, g.psi_max) == (
+    assert (g.W, g.interval, g.U, g.error, g.kappa, g.eps_p, g.crash_n, g.psi_floor("dqn"), g.psi_max) == (
         10_000, 100, 10_000, 0.05, 0.05, 0.2, 5, 0.2, 0.2,
     )  # fmt: skip
     assert (r.interval, r.error) == (500, 4.0)
-    assert StageConfig(learner="ppo", method="eidp", strategy="value", limit="single").psi_lower == 0.4
+    assert StageConfig(method="eidp", strategy="value", limit="single").psi_floor("ppo") == 0.4
     assert g.pseudo_capacity(606) == 151
 
 

@@ -50,7 +50,7 @@ def test_presets_expand_to_the_thesis_grids():
         4.0
     }
     ppo = sweep.build_jobs(sweep.load_preset("thesis-ppo"))
-    assert len(ppo) == 3 * (4 + 64) and {j.config.stage.psi_lower for j in ppo} == {0.4}
+    assert len(ppo) == 3 * (4 + 64) and {j.config.stage.psi_floor(j.config.learner) for j in ppo} == {0.4}
     es = sweep.build_jobs(sweep.load_preset("es"))
     assert all(j.config.random_start for j in es) and {j.config.stage.method for j in es} == {
         "none",
@@ -91,22 +91,35 @@ def test_a_grid_that_cannot_fit_in_memory_is_refused_before_it_starts(tmp_path):
     assert not (tmp_path / "o" / "results.csv").exists() and not list((tmp_path / "o").glob("*/config.json"))
 
 
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/status").read_text().split("State:")[1].split()[0]
+    except (FileNotFoundError, IndexError):
+        return False
+    return state != "Z"  # a zombie has died
+
+
 def test_sweep_resumes_after_sigkill_with_the_same_table(tmp_path):
     whole = tmp_path / "whole"
-    done = _sweep("--preset", str(TINY), "--out", str(whole), "--no-report")
+    done = _sweep("--preset", str(TINY), "--out", str(whole), "--no-report", "--jobs", "1")
     assert done.returncode == 0, done.stderr
     killed = tmp_path / "killed"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "experiments.sweep", "--preset", str(TINY), "--out", str(killed), "--no-report"],
+    proc = subprocess.Popen(  # two runs in two worker processes
+        [sys.executable, "-m", "experiments.sweep", "--preset", str(TINY), "--out", str(killed), "--no-report",
+         "--jobs", "2"],
         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip
     deadline = time.time() + 300
     while time.time() < deadline and not list(killed.glob("EIDP*/call-0001.npz")):
         time.sleep(0.2)
+    children = [int(p) for p in Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()]
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    assert (killed / "DQN__barto-small" / "summary.json").exists()
+    deadline = time.time() + 30
+    while time.time() < deadline and any(_alive(p) for p in children):
+        time.sleep(0.2)
+    assert children and not any(_alive(p) for p in children)  # the workers died with the sweep
     assert not (killed / "EIDP-G_crash_single__barto-small" / "summary.json").exists()
     again = _sweep("--preset", str(TINY), "--out", str(killed), "--no-report")
     assert again.returncode == 0, again.stderr
@@ -269,8 +282,7 @@ def test_mark_masks_diverged_seeds_out_of_the_best_snapshot(tmp_path, monkeypatc
 
 
 def test_train_marks_or_stops_on_divergence():
-    from dsmc.esr import DivergenceError, RunConfig, train
-    from dsmc.stages import StageConfig
+    from dsmc.esr import DivergenceError, RunConfig, StageConfig, train
 
     config = RunConfig(
         map="barto-small", episodes=200, seeds=2, snapshot_every=100, stage=StageConfig(L=100),
@@ -453,8 +465,11 @@ def test_missing_call_files_are_found_at_resume(tmp_path):
     (run / "summary.json").unlink()
     assert not (run / "checkpoint.npz").exists()  # a finished run left none; make an unfinished one
     plan_run = sweep.Run(job.config)
-    carry = plan_run.init(jax.random.key(0))
-    sweep.results.save_checkpoint(run / "checkpoint.npz", carry, calls=np.int64(2))
+    state = plan_run.init(jax.random.key(0))
+    state.emitted = 2
+    state.position = dict.fromkeys(state.position, 2)
+    full, extra = plan_run.checkpoint(state)
+    sweep.results.save_checkpoint(run / "checkpoint.npz", full, calls=np.int64(2), **extra)
     (run / "call-0001.npz").unlink()
     with pytest.raises(sweep.SweepError, match=r"call-0001.npz is missing; run again with --restart-run"):
         sweep.run_job(job, out)

@@ -1,5 +1,5 @@
 """Pseudo initial states (thesis sections 5.2-5.4, Algorithms 8-11): candidate collection
-in fixed-size tables, the four selection strategies and the four distance limits.
+in fixed-size tables, one object per selection strategy, and the four distance limits.
 
 Candidates live in per-state tables over the track's reachable state space (``dsmc.exact``):
 a count (random, crash) and the best qualification seen (value, novelty) per state. This
@@ -23,31 +23,9 @@ import numpy as np
 from flax import struct
 
 from agents.rnd import RND, RNDState
-from dsmc.stages import StageConfig
 from racetrack_jax import CRASHED, is_terminal, outcome_reward
 
 NEG = -jnp.inf
-
-
-@struct.dataclass
-class StageState:
-    """The ESR state of one seed, threaded through the training scan as a pytree."""
-
-    count: jax.Array  # int32[S]: candidates per state (random, crash)
-    qual: jax.Array  # float32[S]: best qualification per state (value, novelty); -inf if none
-    ring: jax.Array  # int32[n]: the episode's last n states (crash)
-    ep_t: jax.Array  # int32: steps into the running episode
-    key: jax.Array
-    rnd: RNDState | None
-    pseudo: jax.Array  # int32[B]: state indices of the current pseudo initial states, -1 empty
-    pseudo_qual: jax.Array  # float32[B]
-    e_pseudo: jax.Array  # float32[B]: E(J_P)
-    archive: jax.Array  # int32[A]: every earlier pseudo set, -1 empty
-    archive_qual: jax.Array  # float32[A]
-    sets: jax.Array  # int32: pseudo sets selected so far
-    e_orig: jax.Array  # float32[R_O]: E(J_O)
-    psi: jax.Array  # float32
-    considered_mark: jax.Array  # int32[H * W]: the learner's considered counts at the last U-stage
 
 
 # --- selection under a distance limit -------------------------------------------------
@@ -121,6 +99,8 @@ def crash_scores(count, cells, n_cells, key):
     """Crash strategy (Algorithm 9): groups are cells, scored by their size; one random
     member per group, drawn in proportion to the states' candidate counts."""
     size = jax.ops.segment_sum(count, cells, n_cells)
+    # the Gumbel-max draw: argmax of log(count) + Gumbel noise picks a state of the group
+    # with probability count / group size, all groups at once
     gumbel = jax.random.gumbel(key, count.shape)
     pick = jnp.where(count > 0, jnp.log(jnp.maximum(count, 1)) + gumbel, NEG)
     _, member = _best_per_group(pick, cells, n_cells)
@@ -145,113 +125,191 @@ def random_scores(count, key, candidates: str = "set"):
     return jnp.where(kept > 0, -time, NEG)
 
 
-class PseudoStates:
-    """Candidate collection (the loop's hook), selection and the archive for one config."""
+# --- the four strategies: candidate step (selectCandidate) and selection scores ----------
+@struct.dataclass
+class Candidates:
+    """C of one seed as per-state tables (fields a strategy does not use stay empty)."""
 
-    def __init__(self, env, env_params, space, config: StageConfig, budget: int, n_sets: int, original):
-        self.env, self.env_params, self.space, self.config = env, env_params, space, config
-        self.budget, self.n_sets = budget, n_sets
-        self.original = jnp.asarray(original)  # bool[S]: the original initial states
-        self.cells = jnp.asarray(env.track.cell_index(space.pos), jnp.int32)
-        self.features = jnp.asarray(jnp.concatenate([space.pos, space.vel], -1), jnp.float32)
-        self.rnd = RND(env) if config.strategy == "novelty" else None
-        self.uniforms = 1 if config.strategy == "random" else 0  # the random strategy's coin
+    count: jax.Array  # int32[N]: candidate entries per state (random, crash)
+    qual: jax.Array  # float32[N]: best qualification per state (value, novelty); -inf if none
+    ring: jax.Array  # int32[n]: the episode's last n states (crash)
+    ep_t: jax.Array  # int32: steps into the running episode (crash)
+    rnd: RNDState | None  # the novelty network (novelty)
 
-    def init(self, key: jax.Array, n_orig: int) -> StageState:
-        k_rnd, key = jax.random.split(key)
-        size = self.space.size
-        return StageState(
+
+class Strategy:
+    """One pseudo-state strategy: ``observe`` adds a transition's candidate to C,
+    ``scores`` ranks C's states for the distance-limited selection (higher first, -inf:
+    not in C). ``uniforms``: uniforms per step that ``observe`` needs."""
+
+    uniforms = 0
+
+    def __init__(self, ctx):
+        self.ctx = ctx  # env, env_params, space, config, original
+
+    def init(self, key) -> Candidates:
+        size = self.ctx.space.size
+        return Candidates(
             count=jnp.zeros(size, jnp.int32),
             qual=jnp.full(size, NEG),
-            ring=jnp.zeros(self.config.crash_n, jnp.int32),
+            ring=jnp.zeros(self.ctx.config.crash_n, jnp.int32),
             ep_t=jnp.int32(0),
-            key=key,
-            rnd=None if self.rnd is None else self.rnd.init(k_rnd),
-            pseudo=jnp.full(self.budget, -1, jnp.int32),
-            pseudo_qual=jnp.zeros(self.budget),
-            e_pseudo=jnp.zeros(self.budget),
-            archive=jnp.full(self.budget * self.n_sets, -1, jnp.int32),
-            archive_qual=jnp.full(self.budget * self.n_sets, NEG),
-            sets=jnp.int32(0),
-            e_orig=jnp.zeros(n_orig),
-            psi=jnp.float32(0.0),
-            considered_mark=jnp.zeros(self.env.track.grid.size, jnp.int32),
+            rnd=None,
         )
 
-    # --- selectCandidate (called on every transition) ---------------------------------
-    def observe(self, hs: StageState, learner, lstate, item, info, region, active, u) -> StageState:
-        strategy = self.config.strategy
-        if strategy is None:
-            return hs
-        state = self.space.index(item.pos, item.vel)
-        fresh = active & (state >= 0) & ~self.original[jnp.maximum(state, 0)]
-        state = jnp.maximum(state, 0)
-        if strategy == "random":
-            keep = fresh & (u[0] < 0.5)
-            return hs.replace(count=hs.count.at[state].add(keep.astype(jnp.int32)))
-        if strategy == "crash":
-            n = self.config.crash_n
-            ring = hs.ring.at[hs.ep_t % n].set(state)
-            back = jnp.where(hs.ep_t + 1 >= n, ring[(hs.ep_t + 1) % n], ring[0])  # s_{t+1-n}, or s_0
-            crashed = active & (item.outcome == CRASHED) & ~self.original[back]
-            ended = item.outcome != 0
-            return hs.replace(
-                count=hs.count.at[back].add(crashed.astype(jnp.int32)),
-                ring=jnp.where(active, ring, hs.ring),
-                ep_t=jnp.where(active, jnp.where(ended, 0, hs.ep_t + 1), hs.ep_t),
-            )
-        obs = self.env.observation(item.pos, item.vel)
-        if strategy == "value":
-            next_obs = self.env.observation(item.next_pos, item.next_vel)
-            terminal = is_terminal(item.outcome)
-            reward = outcome_reward(item.outcome, self.env_params)
-            next_value = jnp.where(terminal, reward, learner.value(lstate, next_obs))
-            quality = info["value"] - next_value  # drop(s_t, s_t+1) = V(s_t) - V(s_t+1)
-            return hs.replace(qual=hs.qual.at[state].max(jnp.where(fresh, quality, NEG)))
-        novelty = self.rnd.novelty(hs.rnd, obs)
-        rnd = self.rnd.train(hs.rnd, obs, active.astype(jnp.float32))
-        return hs.replace(qual=hs.qual.at[state].max(jnp.where(fresh, novelty, NEG)), rnd=rnd)
+    def clear(self, c: Candidates) -> Candidates:
+        return c.replace(count=jnp.zeros_like(c.count), qual=jnp.full_like(c.qual, NEG))
 
-    # --- selectPseudos (every U episodes) ----------------------------------------------
-    def scores(self, hs: StageState, key: jax.Array) -> jax.Array:
-        strategy = self.config.strategy
-        if strategy == "random":
-            return random_scores(hs.count, key, self.config.candidates)
-        if strategy == "crash":
-            return crash_scores(hs.count, self.cells, self.env.track.grid.size, key)
-        return hs.qual
 
-    def select(self, hs: StageState) -> StageState:
+class RandomStrategy(Strategy):
+    """Algorithm 8: each visited state enters C with probability 1/2 (one coin per step);
+    the selection walks C in random order (``random_scores``)."""
+
+    uniforms = 1
+
+    def observe(self, c, learner, lstate, item, info, state, fresh, active, u):
+        keep = fresh & (u[0] < 0.5)
+        return c.replace(count=c.count.at[state].add(keep.astype(jnp.int32)))
+
+    def scores(self, c, key):
+        return random_scores(c.count, key, self.ctx.config.candidates)
+
+
+class CrashStrategy(Strategy):
+    """Algorithm 9: a crash adds the state n steps before it (s_0 if the episode is
+    shorter); groups are cells scored by their size (``crash_scores``)."""
+
+    def observe(self, c, learner, lstate, item, info, state, fresh, active, u):
+        n, original = self.ctx.config.crash_n, self.ctx.original
+        ring = c.ring.at[c.ep_t % n].set(state)
+        back = jnp.where(c.ep_t + 1 >= n, ring[(c.ep_t + 1) % n], ring[0])  # s_{t+1-n}, or s_0
+        crashed = active & (item.outcome == CRASHED) & ~original[back]
+        ended = item.outcome != 0
+        return c.replace(
+            count=c.count.at[back].add(crashed.astype(jnp.int32)),
+            ring=jnp.where(active, ring, c.ring),
+            ep_t=jnp.where(active, jnp.where(ended, 0, c.ep_t + 1), c.ep_t),
+        )
+
+    def scores(self, c, key):
+        ctx = self.ctx
+        return crash_scores(c.count, ctx.cells, ctx.env.track.grid.size, key)
+
+
+class ValueStrategy(Strategy):
+    """Algorithm 10: a state's qualification is its value drop V(s_t) - V(s_t+1), the best
+    copy kept per state."""
+
+    def observe(self, c, learner, lstate, item, info, state, fresh, active, u):
+        env, params = self.ctx.env, self.ctx.env_params
+        next_obs = env.observation(item.next_pos, item.next_vel)
+        reward = outcome_reward(item.outcome, params)
+        next_value = jnp.where(is_terminal(item.outcome), reward, learner.value(lstate, next_obs))
+        quality = info["value"] - next_value
+        return c.replace(qual=c.qual.at[state].max(jnp.where(fresh, quality, NEG)))
+
+    def scores(self, c, key):
+        return c.qual
+
+
+class NoveltyStrategy(Strategy):
+    """Algorithm 11: a state's qualification is its RND novelty; the RND predictor trains
+    on every visited state."""
+
+    def __init__(self, ctx):
+        super().__init__(ctx)
+        self.rnd = RND(ctx.env)
+
+    def init(self, key):
+        return super().init(key).replace(rnd=self.rnd.init(key))
+
+    def observe(self, c, learner, lstate, item, info, state, fresh, active, u):
+        obs = self.ctx.env.observation(item.pos, item.vel)
+        novelty = self.rnd.novelty(c.rnd, obs)
+        rnd = self.rnd.train(c.rnd, obs, active.astype(jnp.float32))
+        return c.replace(qual=c.qual.at[state].max(jnp.where(fresh, novelty, NEG)), rnd=rnd)
+
+    def scores(self, c, key):
+        return c.qual
+
+
+STRATEGY_CLASSES = {
+    "random": RandomStrategy,
+    "crash": CrashStrategy,
+    "value": ValueStrategy,
+    "novelty": NoveltyStrategy,
+}
+
+
+@struct.dataclass
+class PseudoSet:
+    """The current pseudo initial states P of one seed and the archive of earlier sets."""
+
+    states: jax.Array  # int32[B]: state indices, -1 empty
+    qual: jax.Array  # float32[B]
+    e: jax.Array  # float32[B]: E(J_P)
+    archive: jax.Array  # int32[A]: every earlier set's own picks, -1 empty
+    archive_qual: jax.Array  # float32[A]
+    sets: jax.Array  # int32: sets selected so far
+
+    @property
+    def valid(self):
+        return self.states >= 0
+
+
+class PseudoStates:
+    """Candidate collection (the loop's observer) and selectPseudos (Algorithm 7 lines
+    24-28) for one configuration, under a distance limit."""
+
+    def __init__(self, ctx, budget: int, n_sets: int):
+        self.ctx, self.budget, self.n_sets = ctx, budget, n_sets
+        self.strategy = STRATEGY_CLASSES[ctx.config.strategy](ctx)
+        self.uniforms = self.strategy.uniforms
+
+    def init_set(self) -> PseudoSet:
+        archive = self.budget * self.n_sets
+        return PseudoSet(
+            states=jnp.full(self.budget, -1, jnp.int32),
+            qual=jnp.zeros(self.budget),
+            e=jnp.zeros(self.budget),
+            archive=jnp.full(archive, -1, jnp.int32),
+            archive_qual=jnp.full(archive, NEG),
+            sets=jnp.int32(0),
+        )
+
+    def observe(self, c: Candidates, learner, lstate, item, info, active, u) -> Candidates:
+        """selectCandidate: the transition's state, if it is no original initial state."""
+        state = self.ctx.space.index(item.pos, item.vel)
+        fresh = active & (state >= 0) & ~self.ctx.original[jnp.maximum(state, 0)]
+        return self.strategy.observe(c, learner, lstate, item, info, jnp.maximum(state, 0), fresh, active, u)
+
+    def select(self, c: Candidates, p: PseudoSet, key) -> tuple[Candidates, PseudoSet]:
         """P_{j+1} from the candidates, topped up from earlier sets, archived; C cleared."""
-        key, sub = jax.random.split(hs.key)
-        scores = self.scores(hs, sub)
+        ctx = self.ctx
+        scores = self.strategy.scores(c, key)
         picked = select_states(
-            scores, self.cells, self.features, self.config.limit, self.budget, self.env.track.shape
+            scores, ctx.cells, ctx.features, ctx.config.limit, self.budget, ctx.env.track.shape
         )
         quality = jnp.where(picked >= 0, scores[jnp.maximum(picked, 0)], NEG)
         # top up with the most qualified pseudo states of earlier sets (Algorithm 7 line 27)
-        size = self.space.size
+        size = ctx.space.size
         slot_of = lambda states: jnp.where(states >= 0, states, size)  # -1 -> dropped
-        archived = jnp.full(size, NEG).at[slot_of(hs.archive)].max(hs.archive_qual, mode="drop")
+        archived = jnp.full(size, NEG).at[slot_of(p.archive)].max(p.archive_qual, mode="drop")
         qual_of = archived.at[slot_of(picked)].set(quality, mode="drop")
         best, states = jax.lax.top_k(archived.at[slot_of(picked)].set(NEG, mode="drop"), self.budget)
         merged = _first_valid(
             jnp.concatenate([picked, jnp.where(jnp.isfinite(best), states, -1)]), self.budget
         )
         # archive the new set (its own picks) in the next slot
-        slot = (hs.sets % self.n_sets) * self.budget
-        archive = jax.lax.dynamic_update_slice(hs.archive, picked, (slot,))
-        archive_qual = jax.lax.dynamic_update_slice(hs.archive_qual, quality, (slot,))
-        return hs.replace(
-            key=key,
-            pseudo=merged,
-            pseudo_qual=jnp.where(merged >= 0, qual_of[jnp.maximum(merged, 0)], 0.0),
-            archive=archive,
-            archive_qual=archive_qual,
-            sets=hs.sets + 1,
-            count=jnp.zeros_like(hs.count),
-            qual=jnp.full_like(hs.qual, NEG),
+        slot = (p.sets % self.n_sets) * self.budget
+        p = p.replace(
+            states=merged,
+            qual=jnp.where(merged >= 0, qual_of[jnp.maximum(merged, 0)], 0.0),
+            archive=jax.lax.dynamic_update_slice(p.archive, picked, (slot,)),
+            archive_qual=jax.lax.dynamic_update_slice(p.archive_qual, quality, (slot,)),
+            sets=p.sets + 1,
         )
+        return self.strategy.clear(c), p
 
 
 # --- the frontier: how close to the goal the pseudo states and the training come --------

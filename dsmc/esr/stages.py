@@ -13,7 +13,6 @@ from dsmc.bounds import sample_size
 from dsmc.exact import policy_values
 from dsmc.smc import rollout_sums
 
-LEARNERS = ("dqn", "dqnpr", "ppo")
 METHODS = ("none", "eid", "epr", "eidp", "eprp")
 PROPERTIES = ("grp", "return")
 STRATEGIES = ("random", "crash", "value", "novelty")
@@ -48,7 +47,6 @@ class StageConfig:
     picked does not grow with its visits; ``multiset`` keeps one entry per kept visit.
     """
 
-    learner: str = "dqn"
     method: str = "none"
     prop: str = "grp"
     strategy: str | None = None
@@ -70,7 +68,6 @@ class StageConfig:
 
     def __post_init__(self):
         for name, allowed in (
-            ("learner", LEARNERS),
             ("method", METHODS),
             ("prop", PROPERTIES),
             ("evaluation", ENGINES),
@@ -79,8 +76,6 @@ class StageConfig:
         ):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
-        if self.method in ("epr", "eprp") and self.learner == "ppo":
-            raise ValueError(f"{self.method} needs a replay buffer: use it with dqn or dqnpr, not ppo")
         if self.restarts:
             if self.strategy not in STRATEGIES:
                 raise ValueError(f"{self.method} needs strategy in {STRATEGIES}, got {self.strategy!r}")
@@ -93,7 +88,7 @@ class StageConfig:
             )
         if self.B is not None and self.B < 1:
             raise ValueError(f"B must be at least 1, got {self.B}")
-        psi_min = self.psi_lower
+        psi_min = self.psi_floor("dqn")
         if not (0 <= psi_min <= 1 and 0 <= self.psi_max <= 1 and psi_min <= 1 - self.psi_max):
             raise ValueError(
                 f"psi bounds must lie in [0, 1] with psi_min <= 1 - psi_max, got {psi_min} and {self.psi_max}"
@@ -130,19 +125,17 @@ class StageConfig:
         """eps: DSMC's error bound."""
         return self.eps if self.eps is not None else (0.05 if self.prop == "grp" else 4.0)
 
-    @property
-    def psi_lower(self) -> float:
-        return self.psi_min if self.psi_min is not None else (0.4 if self.learner == "ppo" else 0.2)
+    def psi_floor(self, learner: str) -> float:
+        """psi_min: 0.2 for DQN, 0.4 for PPO unless set (Appendix A.1)."""
+        return self.psi_min if self.psi_min is not None else (0.4 if learner == "ppo" else 0.2)
 
     def pseudo_capacity(self, n_free_cells: int) -> int:
         return self.B if self.B is not None else max(1, n_free_cells // 4)
 
     @property
-    def replay(self) -> str:
-        """The DQN replay mode this configuration implies."""
-        if self.method in ("epr", "eprp"):
-            return "region"
-        return "td" if self.learner == "dqnpr" else "uniform"
+    def needs_region_priorities(self) -> bool:
+        """EPR and EPRP set each transition's replay priority from its start region."""
+        return self.method in ("epr", "eprp")
 
 
 # --- formulas -------------------------------------------------------------------------
@@ -195,6 +188,40 @@ def eprp_priority(e_orig, e_pseudo, psi, eps_p, alpha) -> jax.Array:
     return jnp.concatenate(
         [(1 - psi) * epr_priority(e_orig, eps_p, alpha), psi * epr_priority(e_pseudo, eps_p, alpha)]
     )
+
+
+# --- the start rules: each method's Starts after a stage, beside its formulas ---------------
+def _eid(cfg, starts, e_orig, beta, pseudo):
+    """EID (Algorithm 5): the originals' start probabilities p(J)."""
+    return starts.with_prob(eid_probs(e_orig, beta, cfg.eps_p))
+
+
+def _epr(cfg, starts, e_orig, beta, pseudo):
+    """EPR (Algorithm 6): the originals' replay priorities delta(J); starts unchanged."""
+    return starts.replace(priority=epr_priority(e_orig, cfg.eps_p, cfg.alpha))
+
+
+def _eidp(cfg, starts, e_orig, beta, pseudo):
+    """EIDP (Algorithm 7 with EID): p'(J) over originals and pseudo states."""
+    prob = eidp_probs(e_orig, beta, pseudo.e, pseudo.valid, pseudo.psi, cfg.eps_p, cfg.eidp_share)
+    return pseudo.placed(starts).with_prob(prob)
+
+
+def _eprp(cfg, starts, e_orig, beta, pseudo):
+    """EPRP (Algorithm 7 with EPR): mu' and delta'(J)."""
+    prio = eprp_priority(e_orig, pseudo.e, pseudo.psi, cfg.eps_p, cfg.alpha)
+    return pseudo.placed(starts).with_prob(eprp_probs(beta, pseudo.valid)).replace(priority=prio)
+
+
+START_RULES = {"eid": _eid, "epr": _epr, "eidp": _eidp, "eprp": _eprp}
+
+
+def refresh_starts(cfg: StageConfig, starts, e_orig, pseudo=None):
+    """The start table (``agents.loop.Starts``) after a stage: ``pseudo`` (for EIDP / EPRP)
+    has ``e`` (E(J_P)), ``valid``, ``psi`` and ``placed(starts)`` (the table with the pseudo
+    states written after the originals)."""
+    beta = jnp.full(e_orig.shape[0], 1.0 / e_orig.shape[0])  # beta: uniform over the originals
+    return START_RULES[cfg.method](cfg, starts, e_orig, beta, pseudo)
 
 
 def rescaled_return(mean_return, crash_reward, goal_reward):

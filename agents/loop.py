@@ -1,0 +1,336 @@
+"""The seed-vmapped training loop for any learner, with pluggable start regions, a
+transition observer and a per-seed boundary function (ESR's stages, ``dsmc.esr``).
+
+Seeds step together (every per-seed piece is ``jax.vmap``-ed inside one
+``lax.while_loop`` whose body is a chunk of K environment steps, a ``lax.scan``, and then
+the gradient update: the every-K-steps cadence is the loop's structure, so the update is
+never a select computed on every step). But no seed waits for another:
+
+- each seed counts its own episodes and has its own boundaries (every ``block`` episodes);
+  a seed that reaches one is paused for the rest of its chunk, then ``on_boundary`` runs for
+  that seed alone, in a sequential loop over the seeds with a ``lax.cond`` per seed (not
+  vmapped, so a real branch: a stage costs once per seed-stage);
+- a jitted call (``advance``) ends as soon as any seed reaches its ``target`` (its next
+  snapshot boundary); the others are mid-episode and go on in the next call;
+- the driver (``dsmc.esr.Run``) takes finished seeds out of the batch.
+
+Per chunk of K steps, one PRNG call draws every uniform the steps need, and the K
+transitions reach the learner (and the records their arrays) in one write: on CPU the cost
+of a step is mostly its number of kernels (``python -m experiments.bench train``).
+
+A seed's run depends on its key only: chunks are aligned to the loop's steps, the same for
+every seed, and a seed's draws come from its own key chain.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import Any, Protocol
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from agents import sampling
+from agents.replay import Transition
+from racetrack_jax import EnvParams, EnvState, Racetrack
+
+GAMMA = 0.99  # the discount of the recorded returns
+RECORDS = ("discounted_return", "length", "outcome", "region")
+
+
+class Learner(Protocol):
+    """What the loop and the stages need of a learner (``agents.dqn.DQN``, ``agents.ppo.PPO``).
+    ``act`` gets ``act_uniforms`` uniforms in [0, 1) instead of a key (``agents.sampling``)."""
+
+    update_every: int
+    act_uniforms: int
+
+    def init(self, key: jax.Array) -> Any: ...
+    def act(self, state: Any, obs: jax.Array, u: jax.Array) -> tuple[jax.Array, dict]: ...
+    def store(self, state, items: Transition, info: dict, priority, active) -> Any: ...
+    def update(self, state: Any, key: jax.Array, active: jax.Array) -> Any: ...
+    def end_episode(self, state: Any, finished: jax.Array) -> Any: ...
+    def policy(self, state: Any) -> Any: ...  # the greedy policy (``dsmc.policies``)
+    def value(self, state: Any, obs: jax.Array) -> jax.Array: ...  # V(s)
+    def reset_metrics(self, state: Any) -> Any: ...
+    def diagnostics(self, state: Any) -> dict: ...  # loss, q_abs_max, params_finite
+
+
+class Observer(Protocol):
+    """Sees every transition of a seed (ESR's candidate collection), with ``uniforms``
+    uniforms in [0, 1) of its own per step."""
+
+    uniforms: int
+
+    def observe(self, state, learner, learner_state, item: Transition, info: dict, active, u): ...
+
+
+@struct.dataclass
+class Starts:
+    """Start regions of one seed: an episode draws a region with probability ``prob``
+    (``cdf`` is its running sum) and starts in its state; transitions are stored with the
+    region's ``priority`` (EPR)."""
+
+    pos: jax.Array  # int32[R, 2]
+    vel: jax.Array  # int32[R, 2]
+    prob: jax.Array  # float32[R], sums to 1
+    priority: jax.Array  # float32[R]
+    cdf: jax.Array  # float32[R]
+
+    def with_prob(self, prob: jax.Array) -> Starts:
+        return self.replace(prob=prob, cdf=jnp.cumsum(prob, -1))
+
+
+def make_starts(pos, vel, prob, priority) -> Starts:
+    prob = jnp.asarray(prob, jnp.float32)
+    return Starts(
+        pos=jnp.asarray(pos, jnp.int32),
+        vel=jnp.asarray(vel, jnp.int32),
+        prob=prob,
+        priority=jnp.asarray(priority, jnp.float32),
+        cdf=jnp.cumsum(prob, -1),
+    )
+
+
+def default_starts(env: Racetrack, params: EnvParams) -> Starts:
+    """The task's own initial distribution: start cells at rest, or every free cell at
+    rest with random restart (the same distribution as ``Racetrack.reset``)."""
+    cells = env.track.free_cells if bool(params.random_start) else env.track.start_cells
+    n = len(cells)
+    return make_starts(cells, np.zeros_like(cells), np.full(n, 1.0 / n), np.ones(n))
+
+
+@struct.dataclass
+class Episode:
+    """The running episode of one seed."""
+
+    env_state: EnvState
+    region: jax.Array  # int32: its start region
+    ret: jax.Array  # float32: discounted return so far
+    discount: jax.Array  # float32: gamma^t
+    waiting: jax.Array  # bool: ended at a boundary or target; starts afresh when the seed goes on
+
+
+@struct.dataclass
+class LoopState:
+    """Everything a run carries, per seed (leading axis S on every leaf)."""
+
+    learner: Any
+    observer: Any  # the ESR state (None without stages)
+    starts: Starts
+    episode: Episode
+    key: jax.Array
+    episodes: jax.Array  # int32: episodes finished
+    steps: jax.Array  # int32: environment steps taken (the seed's useful work)
+    due: jax.Array  # bool: at a boundary whose on_boundary has not run yet
+    records: dict  # per-episode records [E] of the whole run: RECORDS
+
+
+@struct.dataclass
+class Spec:
+    """The static parts of a loop (hashable by identity, for jit)."""
+
+    env: Racetrack = struct.field(pytree_node=False)
+    params: EnvParams = struct.field(pytree_node=False)
+    learner: Learner = struct.field(pytree_node=False)
+    observer: Observer | None = struct.field(pytree_node=False)
+    block: int | None = struct.field(pytree_node=False)  # episodes between boundaries (None: none)
+    total: int = struct.field(pytree_node=False)  # episodes of the run (the records' length)
+
+
+def fresh_episode(env: Racetrack, starts: Starts, u: jax.Array) -> Episode:
+    """A new episode in a region drawn from ``starts`` with one uniform."""
+    region = sampling.from_cdf(starts.cdf, u)
+    _, state = env.reset_to(starts.pos[region], starts.vel[region])
+    return Episode(
+        env_state=state, region=region, ret=jnp.float32(0), discount=jnp.float32(1), waiting=jnp.bool_(False)
+    )
+
+
+def seed_keys(key: jax.Array, seeds) -> jax.Array:
+    """Seed i's key is fold_in(key, i): a seed's run does not depend on the others."""
+    return jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.asarray(seeds, jnp.int32))
+
+
+def init_state(spec: Spec, key: jax.Array, seeds, starts: Starts, observer_init=None) -> LoopState:
+    """The loop state of ``seeds`` (their indices: seed i uses fold_in(key, i))."""
+    keys = seed_keys(key, seeds)
+    init_keys, run_keys = jax.vmap(jax.random.split)(keys).transpose(1, 0)
+
+    def one(init_key, run_key):
+        k_start, run_key = jax.random.split(run_key)
+        return LoopState(
+            learner=spec.learner.init(init_key),
+            observer=None if observer_init is None else observer_init(init_key),
+            starts=starts,
+            episode=fresh_episode(spec.env, starts, jax.random.uniform(k_start)),
+            key=run_key,
+            episodes=jnp.int32(0),
+            steps=jnp.int32(0),
+            due=jnp.bool_(False),
+            records={
+                "discounted_return": jnp.zeros(spec.total, jnp.float32),
+                "length": jnp.zeros(spec.total, jnp.int32),
+                "outcome": jnp.zeros(spec.total, jnp.int32),
+                "region": jnp.zeros(spec.total, jnp.int32),
+            },
+        )
+
+    return jax.vmap(one)(init_keys, run_keys)
+
+
+def seed_step(spec: Spec, s: LoopState, target: jax.Array, u: jax.Array):
+    """One environment step of one seed. It moves unless it is at its target or at a
+    boundary still to handle; what it stores or records is returned and written once per
+    chunk (``chunk_end``)."""
+    env, params, learner = spec.env, spec.params, spec.learner
+    n_act = learner.act_uniforms
+    ep = s.episode
+    moves = (s.episodes < target) & ~s.due
+    obs = env.get_obs(ep.env_state)
+    action, info = learner.act(s.learner, obs, u[:n_act])
+    noisy = env.noise_event(u[n_act], params)
+    _, next_state, reward, done, _ = env.step_with_noise(ep.env_state, action, noisy, params)
+    item = Transition(
+        pos=ep.env_state.pos,
+        vel=ep.env_state.vel,
+        action=action,
+        noisy=noisy,
+        next_pos=next_state.pos,
+        next_vel=next_state.vel,
+        outcome=next_state.outcome,
+        region=ep.region,
+    )
+    observer = s.observer
+    if spec.observer is not None:
+        observer = spec.observer.observe(observer, learner, s.learner, item, info, moves, u[n_act + 2 :])
+    ret = ep.ret + ep.discount * reward
+    finished = moves & done
+    record = {
+        "at": jnp.where(finished, s.episodes, spec.total),  # total: nothing to record (dropped)
+        "discounted_return": ret,
+        "length": next_state.t,
+        "outcome": next_state.outcome,
+        "region": ep.region,
+    }
+    episodes = s.episodes + finished
+    at_boundary = finished & (spec.block is not None) & (episodes % (spec.block or 1) == 0)
+    stops = at_boundary | (episodes >= target)
+    restart = finished & ~stops
+    fresh = fresh_episode(env, s.starts, u[n_act + 1])
+    moved = jax.tree.map(lambda a, b: jnp.where(moves, a, b), next_state, ep.env_state)
+    episode = Episode(
+        env_state=jax.tree.map(lambda a, b: jnp.where(restart, a, b), fresh.env_state, moved),
+        region=jnp.where(restart, fresh.region, ep.region),
+        ret=jnp.where(restart, 0.0, ret),
+        discount=jnp.where(restart, 1.0, ep.discount * GAMMA),
+        waiting=ep.waiting | (finished & stops),
+    )
+    s = s.replace(
+        learner=learner.end_episode(s.learner, finished),  # epsilon decays before the next step
+        observer=observer,
+        episode=episode,
+        episodes=episodes,
+        steps=s.steps + moves,
+        due=s.due | at_boundary,
+    )
+    return s, ((item, info, s.starts.priority[item.region], moves), record)
+
+
+def chunk_end(spec: Spec, s: LoopState, stored, record, key: jax.Array) -> LoopState:
+    """The chunk's K transitions into the learner and its finished episodes into the
+    records (one scatter each instead of one per step), then the gradient update of a seed
+    that moved on the chunk's last step."""
+    lstate = spec.learner.store(s.learner, *stored)
+    at = record.pop("at")
+    records = {k: s.records[k].at[at].set(v, mode="drop") for k, v in record.items()}
+    lstate = spec.learner.update(lstate, key, stored[-1][-1])
+    return s.replace(learner=lstate, records=records)
+
+
+def _row(tree, i):
+    return jax.tree.map(lambda x: x[i], tree)
+
+
+def _set_row(tree, i, row):
+    return jax.tree.map(lambda x, r: x.at[i].set(r), tree, row)
+
+
+def handle_boundaries(spec: Spec, on_boundary: Callable, s: LoopState) -> LoopState:
+    """``on_boundary(learner, observer, starts, key, episodes) -> (observer, starts, key)``
+    for each seed at a boundary, one seed at a time (a real branch per seed), and its next
+    episode drawn from its new starts."""
+
+    def one(i, s):
+        def run(s):
+            row = _row(s, i)  # slices that on_boundary does not read are never computed
+            observer, starts, key = on_boundary(row.learner, row.observer, row.starts, row.key, row.episodes)
+            key, k_start = jax.random.split(key)
+            episode = fresh_episode(spec.env, starts, jax.random.uniform(k_start))
+            return s.replace(
+                observer=_set_row(s.observer, i, observer),
+                starts=_set_row(s.starts, i, starts),
+                key=s.key.at[i].set(key),
+                episode=_set_row(s.episode, i, episode),
+                due=s.due.at[i].set(False),
+            )
+
+        return jax.lax.cond(s.due[i], run, lambda s: s, s)
+
+    return jax.lax.fori_loop(0, s.due.shape[0], one, s)
+
+
+def restart_waiting(spec: Spec, s: LoopState, target: jax.Array) -> LoopState:
+    """A seed whose episode ended at its last target starts a fresh one (it goes on now)."""
+    key, k_start = jax.random.split(s.key)
+    go = s.episode.waiting & (s.episodes < target)
+    fresh = fresh_episode(spec.env, s.starts, jax.random.uniform(k_start))
+    episode = jax.tree.map(lambda a, b: jnp.where(go, a, b), fresh, s.episode)
+    return s.replace(episode=episode, key=jnp.where(go, key, s.key))
+
+
+def advance(spec: Spec, on_boundary: Callable | None, s: LoopState, target: jax.Array):
+    """Step every seed until one reaches ``target`` (int32[S] episodes), handling the
+    boundaries on the way. Returns the state and the number of chunks computed (the
+    computed seed-steps are chunks x K x S; ``steps`` counts the useful ones)."""
+    learner, observer = spec.learner, spec.observer
+    K, n_u = learner.update_every, learner.act_uniforms + 2 + (0 if observer is None else observer.uniforms)
+
+    s = jax.vmap(functools.partial(restart_waiting, spec))(s, target)
+
+    def body(carry):
+        s, chunks = carry
+        keys = jax.vmap(lambda k: jax.random.split(k, 3))(s.key)
+        u = jax.vmap(lambda k: jax.random.uniform(k, (K, n_u)))(keys[:, 1])
+        s = s.replace(key=keys[:, 0])
+        step = lambda s, u: jax.vmap(functools.partial(seed_step, spec))(s, target, u)
+        s, (stored, record) = jax.lax.scan(step, s, u.swapaxes(0, 1), unroll=True)
+        # unrolled: measured ~10% faster per gradient step on CPU; outputs [K, S, ...]
+        stored, record = jax.tree.map(lambda x: x.swapaxes(0, 1), (stored, record))
+        s = jax.vmap(functools.partial(chunk_end, spec))(s, stored, record, keys[:, 2])
+        if on_boundary is not None:
+            s = jax.lax.cond(s.due.any(), lambda s: handle_boundaries(spec, on_boundary, s), lambda s: s, s)
+        return s, chunks + 1
+
+    def cond(carry):
+        s, _ = carry
+        return jnp.all(s.episodes < target)
+
+    return jax.lax.while_loop(cond, body, (s, jnp.int32(0)))
+
+
+def shard_seeds(tree, n_seeds: int):
+    """Lay the seed axis (every leaf's leading axis) over all local devices when they
+    divide it, so that jitted calls run the seeds in parallel (on CPU:
+    ``XLA_FLAGS=--xla_force_host_platform_device_count=N``). Otherwise as is. On a 2-core
+    CPU this measured slower than one device (the seeds synchronise at every environment
+    step), so it is opt-in; it is meant for several accelerators."""
+    devices = jax.local_devices()
+    if len(devices) < 2 or n_seeds % len(devices):
+        return tree
+    mesh = jax.sharding.Mesh(np.array(devices), ("seed",))
+    by_seed = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seed"))
+    return jax.tree.map(lambda x: jax.device_put(x, by_seed), tree)
