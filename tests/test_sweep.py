@@ -241,7 +241,10 @@ def _divergent_preset(tmp_path, lr="1.0e12", extra=""):
 
 def test_a_diverged_run_stops_with_a_clear_error_and_keeps_its_calls(tmp_path):
     out = tmp_path / "out"
-    result = _sweep("--preset", str(_divergent_preset(tmp_path)), "--out", str(out), "--no-report")
+    # one run at a time: the second run must not have started when the first one stops
+    result = _sweep(
+        "--preset", str(_divergent_preset(tmp_path)), "--out", str(out), "--no-report", "--jobs", "1"
+    )
     assert result.returncode == 2, result.stderr[-2000:]
     line = result.stderr.strip().splitlines()[-1]
     assert re.match(
@@ -256,7 +259,7 @@ def test_a_diverged_run_stops_with_a_clear_error_and_keeps_its_calls(tmp_path):
     assert not (out / "results.csv").exists()  # no row of zeros
     # a changed configuration restarts the stopped run and finishes
     fixed = _divergent_preset(tmp_path, lr="8.0e-4")
-    again = _sweep("--preset", str(fixed), "--out", str(out), "--no-report")
+    again = _sweep("--preset", str(fixed), "--out", str(out), "--no-report", "--jobs", "1")
     assert again.returncode == 0, again.stderr[-2000:]
     assert {r["agent"] for r in _rows(out / "results.csv")} == {"DQN", "EIDP-G crash single"}
     assert not list(out.glob("*/checkpoint.npz"))  # a finished run leaves no checkpoint behind
