@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def _sweep(*args, timeout=600):
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     return subprocess.run(
-        [sys.executable, "-m", "experiments.sweep", *args],
+        [sys.executable, "-m", "experiments.sweep", *args, *([] if "--jobs" in args else ["--jobs", "1"])],
         capture_output=True,
         text=True,
         timeout=timeout,
