@@ -38,7 +38,13 @@ from agents.replay import Transition
 from racetrack_jax import EnvParams, EnvState, Racetrack
 
 GAMMA = 0.99  # the discount of the recorded returns
-RECORDS = ("discounted_return", "length", "outcome", "region")
+RECORD_DTYPES = {
+    "discounted_return": jnp.float32,
+    "length": jnp.int32,
+    "outcome": jnp.int32,
+    "region": jnp.int32,
+}
+RECORDS = tuple(RECORD_DTYPES)
 
 
 class Learner(Protocol):
@@ -171,12 +177,7 @@ def init_state(spec: Spec, key: jax.Array, seeds, starts: Starts, observer_init=
             episodes=jnp.int32(0),
             steps=jnp.int32(0),
             due=jnp.bool_(False),
-            records={
-                "discounted_return": jnp.zeros(spec.total, jnp.float32),
-                "length": jnp.zeros(spec.total, jnp.int32),
-                "outcome": jnp.zeros(spec.total, jnp.int32),
-                "region": jnp.zeros(spec.total, jnp.int32),
-            },
+            records={name: jnp.zeros(spec.total, dtype) for name, dtype in RECORD_DTYPES.items()},
         )
 
     return jax.vmap(one)(init_keys, run_keys)
@@ -217,7 +218,7 @@ def seed_step(spec: Spec, s: LoopState, target: jax.Array, u: jax.Array):
         "region": ep.region,
     }
     episodes = s.episodes + finished
-    at_boundary = finished & (spec.block is not None) & (episodes % (spec.block or 1) == 0)
+    at_boundary = jnp.bool_(False) if spec.block is None else finished & (episodes % spec.block == 0)
     stops = at_boundary | (episodes >= target)
     restart = finished & ~stops
     fresh = fresh_episode(env, s.starts, u[n_act + 1])
@@ -259,17 +260,23 @@ def _set_row(tree, i, row):
     return jax.tree.map(lambda x, r: x.at[i].set(r), tree, row)
 
 
+def after_boundary(spec: Spec, on_boundary: Callable, s: LoopState):
+    """One seed's ``on_boundary(learner, observer, starts, key, episodes) -> (observer,
+    starts, key)`` and its next episode drawn from the new starts: (observer, starts, key,
+    episode)."""
+    observer, starts, key = on_boundary(s.learner, s.observer, s.starts, s.key, s.episodes)
+    key, k_start = jax.random.split(key)
+    return observer, starts, key, fresh_episode(spec.env, starts, jax.random.uniform(k_start))
+
+
 def handle_boundaries(spec: Spec, on_boundary: Callable, s: LoopState) -> LoopState:
-    """``on_boundary(learner, observer, starts, key, episodes) -> (observer, starts, key)``
-    for each seed at a boundary, one seed at a time (a real branch per seed), and its next
-    episode drawn from its new starts."""
+    """``after_boundary`` for each seed at a boundary, one seed at a time (a real branch
+    per seed)."""
 
     def one(i, s):
         def run(s):
-            row = _row(s, i)  # slices that on_boundary does not read are never computed
-            observer, starts, key = on_boundary(row.learner, row.observer, row.starts, row.key, row.episodes)
-            key, k_start = jax.random.split(key)
-            episode = fresh_episode(spec.env, starts, jax.random.uniform(k_start))
+            # slices of the row that on_boundary does not read (the replay) are never computed
+            observer, starts, key, episode = after_boundary(spec, on_boundary, _row(s, i))
             return s.replace(
                 observer=_set_row(s.observer, i, observer),
                 starts=_set_row(s.starts, i, starts),

@@ -12,7 +12,6 @@ import jax.numpy as jnp
 import numpy as np
 
 import dsmc
-from agents.loop import RECORDS
 from experiments import results
 
 
@@ -35,7 +34,7 @@ def start_grp_curves(config, key):
     exactly from the start cells (same noise and step cap) at every snapshot. Returns
     curves float[S, snapshots], every seed's final state and the per-episode records
     [S, episodes]; the thesis keeps each seed's best: ``curves.max(1)``."""
-    from dsmc.esr import Run
+    from dsmc.esr.run import Run, episode_records
 
     run = Run(config)
     state = run.init(key)
@@ -54,8 +53,7 @@ def start_grp_curves(config, key):
         records.append(result.records)
 
     run.run(state, on_call)
-    per_episode = {k: np.concatenate([np.concatenate(list(r[k]), -1) for r in records], -1) for k in RECORDS}
-    return np.array(curves).T, run.final(state), per_episode
+    return np.array(curves).T, run.final(state), episode_records(records)
 
 
 def final_evaluation(

@@ -396,11 +396,9 @@ def run_job(job: Job, out: Path, final_eval: str = "exact", label: str = "") -> 
         note = f"useful {result.useful_fraction:.2f}"
         if "rec_e_orig" in arrays and np.isfinite(arrays["rec_psi"][-1]).all():
             note += f" E(J_O) {arrays['rec_e_orig'][-1].mean():.3f} psi {arrays['rec_psi'][-1].mean():.2f}"
-        if (
-            arrays.get("stage_frontier_pseudo", np.zeros(0)).size
-            and np.isfinite(arrays["stage_frontier_pseudo"]).any()
-        ):
-            low, p10, median = np.nanmin(arrays["stage_frontier_pseudo"][-1], 0)  # min / 10th pct / median
+        frontier = arrays.get("stage_frontier_pseudo")  # [selections, S, 3]
+        if frontier is not None and len(frontier) and np.isfinite(frontier[-1]).any():
+            low, p10, median = np.nanmin(frontier[-1], 0)  # min / 10th pct / median
             note += f" pseudo frontier {low:.0f}/{p10:.0f}/{median:.0f}"
         note += f" loss {arrays['rec_loss'].mean():.3g} max|Q| {arrays['rec_q_abs_max'].max():.3g}"
         progress.update(end, first, note)

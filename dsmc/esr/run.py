@@ -25,7 +25,7 @@ from agents import loop
 from agents.dqn import DQN, DQNConfig
 from agents.ppo import PPO, PPOConfig
 from dsmc.esr.pseudo import Candidates, PseudoSet, PseudoStates, distance_quantiles
-from dsmc.esr.stages import Evaluator, StageConfig, psi_of, refresh_starts
+from dsmc.esr.stages import Evaluator, PseudoStarts, StageConfig, psi_of, refresh_starts
 from dsmc.exact import state_space
 from racetrack_jax import COLLISION_RULES, EnvParams, Racetrack, load_track
 
@@ -133,6 +133,18 @@ class StageContext:
     features: jax.Array  # float32[N, 4]: (x, y, vx, vy), for the max distance limit
 
 
+class CandidateObserver:
+    """The loop's observer in ESR runs: candidate collection on the ESR state's C."""
+
+    def __init__(self, pseudo: PseudoStates):
+        self.pseudo, self.uniforms = pseudo, pseudo.uniforms
+
+    def observe(self, hs: ESRState, learner, lstate, item, info, active, u) -> ESRState:
+        return hs.replace(
+            candidates=self.pseudo.observe(hs.candidates, learner, lstate, item, info, active, u)
+        )
+
+
 @dataclasses.dataclass(frozen=True)
 class CallResult:
     """What one planned call hands out, every seed stacked in seed order: ``records``
@@ -168,8 +180,8 @@ class RunState:
     position: dict[int, int]  # seed -> index of the planned call it is in
     pending: dict[int, dict[int, dict]]  # call -> seed -> its results
     emitted: int = 0
-    useful: float = 0.0
-    computed: float = 0.0
+    useful: int = 0  # seed-steps taken since the last call was handed out
+    computed: int = 0  # seed slots computed since then
 
 
 def _take(tree, index):
@@ -230,7 +242,7 @@ class Run:
             env=self.env,
             params=self.env_params,
             learner=self.learner,
-            observer=self._observer() if self.pseudo is not None else None,
+            observer=None if self.pseudo is None else CandidateObserver(self.pseudo),
             block=self.block if self.staged else None,
             total=cfg.episodes,
         )
@@ -238,20 +250,10 @@ class Run:
         # the loop state is donated: replay buffers are updated in place, never copied per call
         self._advance = jax.jit(functools.partial(loop.advance, self.spec, on_boundary), donate_argnums=0)
         self._reset_metrics = jax.jit(self._reset_metrics_impl, donate_argnums=0)
-
-    def _observer(self):
-        pseudo = self.pseudo
-
-        class Observer:  # the loop's observer: ESR's candidate collection on its state
-            uniforms = pseudo.uniforms
-
-            @staticmethod
-            def observe(hs, learner, lstate, item, info, active, u):
-                return hs.replace(
-                    candidates=pseudo.observe(hs.candidates, learner, lstate, item, info, active, u)
-                )
-
-        return Observer()
+        # every seed's diagnostics and policy parameters: the replay is not read, not copied
+        self._snapshot = jax.jit(
+            jax.vmap(lambda lstate: (self.learner.diagnostics(lstate), self.learner.policy(lstate).params))
+        )
 
     # --- the ESR state and the stages (one seed) -----------------------------------------
     def initial_starts(self) -> loop.Starts:
@@ -286,26 +288,18 @@ class Run:
             },
         )
 
-    def _pseudo_view(self, hs: ESRState):
-        """What the start rules need of the pseudo set."""
-        space, n_orig = self.space, self.n_orig
-        p, psi = hs.pseudo, hs.psi
-
-        class View:
-            e, valid = p.e, p.valid
-
-            @staticmethod
-            def placed(starts):
-                state = jnp.maximum(p.states, 0)
-                pos = starts.pos.at[n_orig:].set(jnp.asarray(space.pos)[state])
-                vel = starts.vel.at[n_orig:].set(jnp.asarray(space.vel)[state])
-                return starts.replace(pos=pos, vel=vel)
-
-        View.psi = psi
-        return View
-
     def _refresh(self, hs: ESRState, starts):
-        pseudo = self._pseudo_view(hs) if self.pseudo is not None else None
+        pseudo = None
+        if self.pseudo is not None:
+            p, state = hs.pseudo, jnp.maximum(hs.pseudo.states, 0)
+            space = self.space
+            pseudo = PseudoStarts(
+                pos=jnp.asarray(space.pos)[state],
+                vel=jnp.asarray(space.vel)[state],
+                e=p.e,
+                valid=p.valid,
+                psi=hs.psi,
+            )
         return refresh_starts(self.config.stage, starts, hs.e_orig, pseudo)
 
     def l_stage(self, lstate, hs: ESRState, starts, key, episode):
@@ -391,9 +385,7 @@ class Run:
         return RunState(loop=state, rows=seeds, done={}, position=dict.fromkeys(seeds, 0), pending={})
 
     def _point(self, s: loop.LoopState) -> loop.LoopState:
-        observer, starts, key = self.on_boundary(s.learner, s.observer, s.starts, s.key, s.episodes)
-        key, k_start = jax.random.split(key)
-        episode = loop.fresh_episode(self.env, starts, jax.random.uniform(k_start))
+        observer, starts, key, episode = loop.after_boundary(self.spec, self.on_boundary, s)
         return s.replace(observer=observer, starts=starts, key=key, episode=episode)
 
     def _reset_metrics_impl(self, s: loop.LoopState, mask: jax.Array) -> loop.LoopState:
@@ -407,16 +399,18 @@ class Run:
 
         return s.replace(learner=jax.vmap(one)(s.learner, mask))
 
-    def _seed_results(self, row: loop.LoopState, call: dict) -> dict:
-        """One seed's results of one planned call, read from its state (numpy)."""
+    def _seed_results(self, s: loop.LoopState, i: int, call: dict, snapshot) -> dict:
+        """Row ``i``'s results of one planned call (numpy); ``snapshot``: ``self._snapshot``
+        of ``s``."""
         start, end, block = call["start"], call["end"], self.block
-        out = {k: np.asarray(row.records[k][start:end]).reshape(-1, block) for k in loop.RECORDS}
-        out |= {k: np.asarray(v) for k, v in self.learner.diagnostics(row.learner).items()}
-        out["params"] = [np.asarray(p) for p in jax.tree.leaves(self.learner.policy(row.learner).params)]
+        out = {k: np.asarray(s.records[k][i, start:end]).reshape(-1, block) for k in loop.RECORDS}
+        diagnostics, params = snapshot
+        out |= {k: np.asarray(v[i]) for k, v in diagnostics.items()}
+        out["params"] = [np.asarray(p[i]) for p in jax.tree.leaves(params)]
         if self.staged:
             blocks = slice(start // block + 1, end // block + 1)
-            out["e_orig"] = np.asarray(row.observer.e_orig_log[blocks])
-            out["psi"] = np.asarray(row.observer.psi_log[blocks])
+            out["e_orig"] = np.asarray(s.observer.e_orig_log[i, blocks])
+            out["psi"] = np.asarray(s.observer.psi_log[i, blocks])
         if self.pseudo is not None:
             stage = self.config.stage
             first = start if start == 0 else start + 1  # the selection at e = 0 belongs to call 0
@@ -425,7 +419,7 @@ class Run:
                 for j in range(self.n_sets)
                 if first <= stage.W + j * stage.U <= end and stage.W + j * stage.U < self.config.episodes
             ]
-            out["selections"] = {k: np.asarray(v)[js] for k, v in row.observer.selections.items()}
+            out["selections"] = {k: np.asarray(v[i])[js] for k, v in s.observer.selections.items()}
             out["selection_episode"] = np.array([stage.W + j * stage.U for j in js], np.int64)
         return out
 
@@ -457,10 +451,10 @@ class Run:
             ready = all(state.position[s] > state.emitted for s in state.position)
             if ready:
                 records, selections, params = self._gather(state.pending[state.emitted])
-                result = CallResult(records, selections, params, int(state.useful), int(state.computed))
+                result = CallResult(records, selections, params, state.useful, state.computed)
                 del state.pending[state.emitted]
                 state.emitted += 1
-                state.useful = state.computed = 0.0
+                state.useful = state.computed = 0
                 yield state.emitted - 1, result
                 continue
             self._step(state, plan)
@@ -474,9 +468,10 @@ class Run:
         state.useful += int(np.asarray(state.loop.steps).sum()) - steps_before
         state.computed += int(chunks) * self.learner.update_every * len(state.rows)
         finished_call = episodes >= target
+        snapshot = self._snapshot(state.loop.learner) if finished_call.any() else None
         for i in np.flatnonzero(finished_call):
             seed, call = state.rows[i], state.position[state.rows[i]]
-            state.pending.setdefault(call, {})[seed] = self._seed_results(_take(state.loop, i), plan[call])
+            state.pending.setdefault(call, {})[seed] = self._seed_results(state.loop, i, plan[call], snapshot)
             state.position[seed] = call + 1
         state.loop = self._reset_metrics(state.loop, jnp.asarray(finished_call))
         leaving = [i for i, s in enumerate(state.rows) if state.position[s] == len(plan)]
@@ -501,7 +496,7 @@ class Run:
         extra = {
             "seeds": np.array(seeds, np.int64),
             "position": np.array([state.position[s] for s in seeds], np.int64),
-            "work": np.array([state.emitted, state.useful, state.computed], np.float64),
+            "work": np.array([state.emitted, state.useful, state.computed], np.int64),
         }
         for call, per_seed in state.pending.items():
             for seed, res in per_seed.items():
@@ -519,7 +514,7 @@ class Run:
         """The RunState of ``checkpoint``'s output."""
         seeds = [int(s) for s in extra["seeds"]]
         position = dict(zip(seeds, (int(p) for p in extra["position"]), strict=True))
-        emitted, useful, computed = (float(x) for x in extra["work"])
+        emitted, useful, computed = (int(x) for x in extra["work"])
         pending: dict[int, dict[int, dict]] = {}
         for key in sorted(k for k in extra if k.startswith("pending-")):
             _, call, seed, name = key.split("-", 3)
@@ -543,7 +538,7 @@ class Run:
             done=done,
             position=position,
             pending=pending,
-            emitted=int(emitted),
+            emitted=emitted,
             useful=useful,
             computed=computed,
         )
@@ -574,6 +569,13 @@ def diverged(records: dict) -> dict[int, str]:
     return out
 
 
+def episode_records(records: list[dict]) -> dict:
+    """The per-episode records of calls ([blocks, S, L] each) along one axis: [S, episodes]."""
+    return {
+        k: np.concatenate([np.concatenate(list(r[k]), axis=-1) for r in records], -1) for k in loop.RECORDS
+    }
+
+
 def train(config: RunConfig, key: jax.Array, seeds=None) -> tuple[loop.LoopState, dict]:
     """A whole run: every seed's final state and the records of every call, concatenated
     along the episode axis ([S, episodes] for the per-episode ones); ``blocks``: E(J_O) and
@@ -602,11 +604,8 @@ def train(config: RunConfig, key: jax.Array, seeds=None) -> tuple[loop.LoopState
                 )
             marked.setdefault(seed, plan[index]["end"])
         stages.append(result.selections)
-    per_episode = {
-        k: np.concatenate([np.concatenate(list(r[k]), axis=-1) for r in episodes], -1) for k in loop.RECORDS
-    }
     return run.final(state), {
-        **per_episode,
+        **episode_records(episodes),
         "blocks": {k: np.concatenate([b[k] for b in blocks]) for k in ("e_orig", "psi")} if blocks else {},
         "stages": stages,
         "calls": calls,

@@ -8,6 +8,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+from flax import struct
 
 from dsmc.bounds import sample_size
 from dsmc.exact import policy_values
@@ -201,25 +202,42 @@ def _epr(cfg, starts, e_orig, beta, pseudo):
     return starts.replace(priority=epr_priority(e_orig, cfg.eps_p, cfg.alpha))
 
 
+def _placed(starts, pseudo):
+    """The start table with the pseudo states written after the originals."""
+    n_orig = starts.pos.shape[0] - pseudo.pos.shape[0]
+    return starts.replace(
+        pos=starts.pos.at[n_orig:].set(pseudo.pos), vel=starts.vel.at[n_orig:].set(pseudo.vel)
+    )
+
+
 def _eidp(cfg, starts, e_orig, beta, pseudo):
     """EIDP (Algorithm 7 with EID): p'(J) over originals and pseudo states."""
     prob = eidp_probs(e_orig, beta, pseudo.e, pseudo.valid, pseudo.psi, cfg.eps_p, cfg.eidp_share)
-    return pseudo.placed(starts).with_prob(prob)
+    return _placed(starts, pseudo).with_prob(prob)
 
 
 def _eprp(cfg, starts, e_orig, beta, pseudo):
     """EPRP (Algorithm 7 with EPR): mu' and delta'(J)."""
     prio = eprp_priority(e_orig, pseudo.e, pseudo.psi, cfg.eps_p, cfg.alpha)
-    return pseudo.placed(starts).with_prob(eprp_probs(beta, pseudo.valid)).replace(priority=prio)
+    return _placed(starts, pseudo).with_prob(eprp_probs(beta, pseudo.valid)).replace(priority=prio)
 
 
 START_RULES = {"eid": _eid, "epr": _epr, "eidp": _eidp, "eprp": _eprp}
 
 
-def refresh_starts(cfg: StageConfig, starts, e_orig, pseudo=None):
-    """The start table (``agents.loop.Starts``) after a stage: ``pseudo`` (for EIDP / EPRP)
-    has ``e`` (E(J_P)), ``valid``, ``psi`` and ``placed(starts)`` (the table with the pseudo
-    states written after the originals)."""
+@struct.dataclass
+class PseudoStarts:
+    """What the EIDP / EPRP rules read of one seed's pseudo set."""
+
+    pos: jax.Array  # int32[B, 2]
+    vel: jax.Array  # int32[B, 2]
+    e: jax.Array  # float32[B]: E(J_P)
+    valid: jax.Array  # bool[B]
+    psi: jax.Array  # float32
+
+
+def refresh_starts(cfg: StageConfig, starts, e_orig, pseudo: PseudoStarts | None = None):
+    """The start table (``agents.loop.Starts``) after a stage; ``pseudo`` for EIDP / EPRP."""
     beta = jnp.full(e_orig.shape[0], 1.0 / e_orig.shape[0])  # beta: uniform over the originals
     return START_RULES[cfg.method](cfg, starts, e_orig, beta, pseudo)
 
