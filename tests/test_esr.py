@@ -106,7 +106,7 @@ def test_a_seed_does_not_depend_on_the_seeds_beside_it(method):
     """Seed i of a 3-seed run is the 1-seed run of seed i: its first block is identical
     (vmapped float reductions may make them part later), and no seed waits for another."""
     stage = {"method": method} | ({"strategy": "random", "limit": "single"} if method == "eidp" else {})
-    run = _run(episodes=300, seeds=3, **stage)
+    run = _run(episodes=200, seeds=3, **stage)
     _, together = _execute(run)
     _, alone = _execute(run, seeds=[2])
     for name in ("discounted_return", "length", "outcome", "region"):
@@ -144,28 +144,26 @@ def test_seed_axis_sharded_over_two_host_devices_gives_the_same_run(tmp_path):
     import sys
     from pathlib import Path
 
-    script = tmp_path / "sharded.py"
+    script = tmp_path / "sharded.py"  # one process with two host devices runs the run both ways
     script.write_text(
         "import dataclasses, sys, jax, numpy as np\n"
         "sys.path.insert(0, sys.argv[2])\n"
         "from test_esr import _run, _execute\n"
-        "run = _run(episodes=300, method='eidp', strategy='value', limit='regions2', seeds=2)\n"
-        "run.config = dataclasses.replace(run.config, shard_seeds=sys.argv[3] == '1')\n"
-        "state = run.init(jax.random.key(0))\n"
-        "assert len(state.loop.episodes.sharding.device_set) == (2 if sys.argv[3] == '1' else 1)\n"
-        "out = [r for _, r in run.calls(state)]\n"
-        "np.savez(sys.argv[1], *[r.records['discounted_return'] for r in out], e=run.final(state).observer.e_orig)\n"
+        "for flag in (False, True):\n"
+        "    run = _run(episodes=200, method='eidp', strategy='value', limit='regions2', seeds=2)\n"
+        "    run.config = dataclasses.replace(run.config, shard_seeds=flag)\n"
+        "    state = run.init(jax.random.key(0))\n"
+        "    assert len(state.loop.episodes.sharding.device_set) == (2 if flag else 1)\n"
+        "    out = [r for _, r in run.calls(state)]\n"
+        "    e = run.final(state).observer.e_orig\n"
+        "    np.savez(f'{sys.argv[1]}/r{int(flag)}.npz', *[r.records['discounted_return'] for r in out], e=e)\n"
     )
     tests = str(Path(__file__).parent)
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
-    for flag in ("0", "1"):
-        done = subprocess.run(
-            [sys.executable, str(script), str(tmp_path / f"r{flag}.npz"), tests, flag],
-            env=env,
-            capture_output=True,
-            text=True,
-        )
-        assert done.returncode == 0, done.stderr[-2000:]
+    done = subprocess.run(
+        [sys.executable, str(script), str(tmp_path), tests], env=env, capture_output=True, text=True
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
     a, b = np.load(tmp_path / "r0.npz"), np.load(tmp_path / "r1.npz")
     assert a.files == b.files
     for name in a.files:

@@ -187,28 +187,15 @@ def test_ray_executor_on_a_local_cluster(tmp_path):
         assert result.returncode == 0, result.stderr[-3000:]
         rows = _rows(out / "results.csv")
         assert [r["agent"] for r in rows] == ["DQN", "EIDP-G crash single"]
-        local = _sweep(
-            "--preset", str(TINY), "--out", str(tmp_path / "local"), "--no-report", "--episodes", "200"
-        )
-        assert local.returncode == 0, local.stderr
-        assert rows == _rows(tmp_path / "local" / "results.csv")  # same results, same layout
         for run in out.glob("*/summary.json"):  # each run executed in a Ray worker process
             process = json.loads(run.read_text())["process"]
             assert process["ray_node"] and process["ray_worker"] and process["pid"] != os.getpid()
         again = _sweep(*on_ray)
         assert again.returncode == 0 and _rows(out / "results.csv") == rows  # finished runs are skipped
-        jobs = _sweep(
-            "--preset",
-            str(TINY),
-            "--out",
-            str(tmp_path / "jobs"),
-            "--no-report",
-            "--episodes",
-            "200",
-            "--jobs",
-            "2",
-        )
-        assert jobs.returncode == 0 and _rows(tmp_path / "jobs" / "results.csv") == rows  # --jobs 2: the same
+        # --jobs 2 (each run in its own local process) gives the same results and layout; the
+        # SIGKILL test compares --jobs 2 with --jobs 1
+        jobs = _sweep("--preset", str(TINY), "--out", str(tmp_path / "jobs"), *on_ray[-3:], "--jobs", "2")
+        assert jobs.returncode == 0 and _rows(tmp_path / "jobs" / "results.csv") == rows
         pids = {
             json.loads(p.read_text())["process"]["pid"] for p in (tmp_path / "jobs").glob("*/summary.json")
         }
