@@ -56,6 +56,18 @@ def start_grp_curves(config, key):
     return np.array(curves).T, run.final(state), episode_records(records)
 
 
+def snapshot_calls(plan: list[dict], config) -> list[int]:
+    """The calls whose parameters are snapshots: those ending every ``snapshot_every``
+    episodes and the last. A staged run's calls also end at its selection points (every U
+    episodes after W); those are not snapshots, so that every method of a grid picks its
+    best policy from as many snapshots as the others."""
+    return [
+        i
+        for i, step in enumerate(plan)
+        if step["end"] % config.snapshot_every == 0 or step["end"] == config.episodes
+    ]
+
+
 def final_evaluation(
     run, job, folder: Path, plan: list[dict], carry, engine: str = "exact", diverged_seeds=(),
     with_optimal: bool = True, progress=None,
@@ -76,6 +88,7 @@ def final_evaluation(
     pseudo_count = np.zeros((cfg.seeds, env.track.grid.size))
     key = jax.random.key(1)
     work = [0, 0]  # useful and computed seed-steps of the whole run
+    snapshots = snapshot_calls(plan, cfg)
     for i, step in enumerate(plan):
         with np.load(folder / f"call-{i:04d}.npz") as data:
             arrays = {k: data[k] for k in data.files}
@@ -99,8 +112,11 @@ def final_evaluation(
         curves["q_abs_max"].append(arrays["rec_q_abs_max"])
         work[0] += int(arrays["useful_steps"])
         work[1] += int(arrays["computed_steps"])
-        if progress is not None and i and i % max(1, len(plan) // 10) == 0:
-            progress(f"final evaluation: snapshot {i + 1} of {len(plan)}")
+        if i not in snapshots:
+            continue
+        n = snapshots.index(i)
+        if progress is not None and n and n % max(1, len(snapshots) // 10) == 0:
+            progress(f"final evaluation: snapshot {n + 1} of {len(snapshots)}")
         leaves = [arrays[f"param{j:03d}"] for j in range(treedef.num_leaves)]
         for s in healthy:
             policy = template.replace(params=jax.tree.unflatten(treedef, [x[s] for x in leaves]))

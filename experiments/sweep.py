@@ -35,7 +35,7 @@ from agents.dqn import DQNConfig
 from agents.ppo import PPOConfig
 from dsmc.esr import Run, RunConfig, StageConfig, diverged, replay_memory
 from experiments import results
-from experiments.evaluate import final_evaluation
+from experiments.evaluate import final_evaluation, snapshot_calls
 from experiments.report import ReportError, build_report
 from racetrack_jax import Racetrack, TrackError, load_track
 
@@ -403,7 +403,10 @@ def run_job(job: Job, out: Path, final_eval: str = "exact", label: str = "") -> 
         note += f" loss {arrays['rec_loss'].mean():.3g} max|Q| {arrays['rec_q_abs_max'].max():.3g}"
         progress.update(end, first, note)
     carry = run.final(state)
-    progress.log_line(f"final evaluation ({final_eval}) of {len(plan)} snapshots x {job.config.seeds} seeds")
+    n_snapshots = len(snapshot_calls(plan, job.config))
+    progress.log_line(
+        f"final evaluation ({final_eval}) of {n_snapshots} snapshots x {job.config.seeds} seeds"
+    )
     # the optimal values need the exact state space: skipped (NaN) where it cannot fit
     with_optimal = final_eval == "exact" or dsmc.state_space_bytes(run.env) < 0.4 * physical_memory()
     summary = final_evaluation(

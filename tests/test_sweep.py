@@ -498,3 +498,17 @@ def test_ctrl_c_stops_with_one_line(tmp_path):
     assert proc.returncode == 130, stderr[-2000:]
     assert stderr.strip().splitlines()[-1].startswith("stopped: run the same command again to resume")
     assert "Traceback" not in stderr
+
+
+def test_every_method_is_judged_on_the_same_snapshots():
+    """A staged run's calls also end at its selection points; only the snapshot boundaries
+    (and the last call) are snapshots, so EIDP and DQN pick their best from as many."""
+    from dsmc.esr import Run, RunConfig, StageConfig
+    from experiments.evaluate import snapshot_calls
+
+    eidp = StageConfig(method="eidp", strategy="random", limit="single", W=100, L=100, U=100)
+    for stage, calls in ((eidp, 10), (StageConfig(), 4)):
+        config = RunConfig(map="barto-small", episodes=1000, seeds=1, snapshot_every=300, stage=stage)
+        plan = Run(config).plan()
+        assert len(plan) == calls
+        assert [plan[i]["end"] for i in snapshot_calls(plan, config)] == [300, 600, 900, 1000]
