@@ -43,29 +43,20 @@ def start_grp_curves(config, key):
     template = seed_policy(run.learner, state.loop.learner, 0)
     treedef = jax.tree.structure(template.params)
     curves, records = [], []
+    plan = run.plan()
 
     def on_call(index, result, state):
+        records.append(result.records)
+        if not plan[index]["snapshot"]:
+            return
         grp = []
         for s in range(config.seeds):
             policy = template.replace(params=jax.tree.unflatten(treedef, [p[s] for p in result.params]))
             grp.append(float(dsmc.exact(run.env, eval_params, policy).grp_at(pos, vel).mean()))
         curves.append(grp)
-        records.append(result.records)
 
     run.run(state, on_call)
     return np.array(curves).T, run.final(state), episode_records(records)
-
-
-def snapshot_calls(plan: list[dict], config) -> list[int]:
-    """The calls whose parameters are snapshots: those ending every ``snapshot_every``
-    episodes and the last. A staged run's calls also end at its selection points (every U
-    episodes after W); those are not snapshots, so that every method of a grid picks its
-    best policy from as many snapshots as the others."""
-    return [
-        i
-        for i, step in enumerate(plan)
-        if step["end"] % config.snapshot_every == 0 or step["end"] == config.episodes
-    ]
 
 
 def final_evaluation(
@@ -88,7 +79,7 @@ def final_evaluation(
     pseudo_count = np.zeros((cfg.seeds, env.track.grid.size))
     key = jax.random.key(1)
     work = [0, 0]  # useful and computed seed-steps of the whole run
-    snapshots = snapshot_calls(plan, cfg)
+    snapshots = [i for i, step in enumerate(plan) if step["snapshot"]]
     for i, step in enumerate(plan):
         with np.load(folder / f"call-{i:04d}.npz") as data:
             arrays = {k: data[k] for k in data.files}
@@ -112,7 +103,7 @@ def final_evaluation(
         curves["q_abs_max"].append(arrays["rec_q_abs_max"])
         work[0] += int(arrays["useful_steps"])
         work[1] += int(arrays["computed_steps"])
-        if i not in snapshots:
+        if not step["snapshot"]:
             continue
         n = snapshots.index(i)
         if progress is not None and n and n % max(1, len(snapshots) // 10) == 0:

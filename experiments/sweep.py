@@ -35,7 +35,7 @@ from agents.dqn import DQNConfig
 from agents.ppo import PPOConfig
 from dsmc.esr import Run, RunConfig, StageConfig, diverged, replay_memory
 from experiments import results
-from experiments.evaluate import final_evaluation, snapshot_calls
+from experiments.evaluate import final_evaluation
 from experiments.report import ReportError, build_report
 from racetrack_jax import Racetrack, TrackError, load_track
 
@@ -403,7 +403,7 @@ def run_job(job: Job, out: Path, final_eval: str = "exact", label: str = "") -> 
         note += f" loss {arrays['rec_loss'].mean():.3g} max|Q| {arrays['rec_q_abs_max'].max():.3g}"
         progress.update(end, first, note)
     carry = run.final(state)
-    n_snapshots = len(snapshot_calls(plan, job.config))
+    n_snapshots = sum(step["snapshot"] for step in plan)
     progress.log_line(
         f"final evaluation ({final_eval}) of {n_snapshots} snapshots x {job.config.seeds} seeds"
     )

@@ -101,7 +101,7 @@ def _alive(pid: int) -> bool:
 
 def test_sweep_resumes_after_sigkill_with_the_same_table(tmp_path):
     whole = tmp_path / "whole"
-    done = _sweep("--preset", str(TINY), "--out", str(whole), "--no-report", "--jobs", "1")
+    done = _sweep("--preset", str(TINY), "--out", str(whole), "--no-report")  # --jobs 1
     assert done.returncode == 0, done.stderr
     killed = tmp_path / "killed"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -228,10 +228,8 @@ def _divergent_preset(tmp_path, lr="1.0e12", extra=""):
 
 def test_a_diverged_run_stops_with_a_clear_error_and_keeps_its_calls(tmp_path):
     out = tmp_path / "out"
-    # one run at a time: the second run must not have started when the first one stops
-    result = _sweep(
-        "--preset", str(_divergent_preset(tmp_path)), "--out", str(out), "--no-report", "--jobs", "1"
-    )
+    # one run at a time (_sweep's default): the second run must not have started when the first stops
+    result = _sweep("--preset", str(_divergent_preset(tmp_path)), "--out", str(out), "--no-report")
     assert result.returncode == 2, result.stderr[-2000:]
     line = result.stderr.strip().splitlines()[-1]
     assert re.match(
@@ -246,7 +244,7 @@ def test_a_diverged_run_stops_with_a_clear_error_and_keeps_its_calls(tmp_path):
     assert not (out / "results.csv").exists()  # no row of zeros
     # a changed configuration restarts the stopped run and finishes
     fixed = _divergent_preset(tmp_path, lr="8.0e-4")
-    again = _sweep("--preset", str(fixed), "--out", str(out), "--no-report", "--jobs", "1")
+    again = _sweep("--preset", str(fixed), "--out", str(out), "--no-report")
     assert again.returncode == 0, again.stderr[-2000:]
     assert {r["agent"] for r in _rows(out / "results.csv")} == {"DQN", "EIDP-G crash single"}
     assert not list(out.glob("*/checkpoint.npz"))  # a finished run leaves no checkpoint behind
@@ -504,11 +502,10 @@ def test_every_method_is_judged_on_the_same_snapshots():
     """A staged run's calls also end at its selection points; only the snapshot boundaries
     (and the last call) are snapshots, so EIDP and DQN pick their best from as many."""
     from dsmc.esr import Run, RunConfig, StageConfig
-    from experiments.evaluate import snapshot_calls
 
     eidp = StageConfig(method="eidp", strategy="random", limit="single", W=100, L=100, U=100)
     for stage, calls in ((eidp, 10), (StageConfig(), 4)):
         config = RunConfig(map="barto-small", episodes=1000, seeds=1, snapshot_every=300, stage=stage)
         plan = Run(config).plan()
         assert len(plan) == calls
-        assert [plan[i]["end"] for i in snapshot_calls(plan, config)] == [300, 600, 900, 1000]
+        assert [step["end"] for step in plan if step["snapshot"]] == [300, 600, 900, 1000]

@@ -362,8 +362,11 @@ class Run:
 
     # --- the plan and the driver -----------------------------------------------------------
     def plan(self) -> list[dict]:
-        """The run as planned calls {"start", "end"} (episodes): they end at the snapshot
-        boundaries and, in staged runs, at W and at every selection point W + jU."""
+        """The run as planned calls {"start", "end", "snapshot"} (episodes): they end at the
+        snapshot boundaries and, in staged runs, at W and at every selection point W + jU.
+        ``snapshot``: whether the call's parameters are a snapshot (it ends every
+        ``snapshot_every`` episodes, or the run): a staged run's other calls are not, so that
+        every method of a grid picks its best policy from as many snapshots as the others."""
         cfg, stage = self.config, self.config.stage
         ends = set(range(cfg.snapshot_every, cfg.episodes + 1, cfg.snapshot_every)) | {cfg.episodes}
         if self.staged:
@@ -371,7 +374,10 @@ class Run:
             if stage.restarts:
                 ends |= set(range(stage.W + stage.U, cfg.episodes, stage.U))
         ends = sorted(e for e in ends if e > 0)
-        return [{"start": start, "end": end} for start, end in zip([0, *ends[:-1]], ends, strict=True)]
+        return [
+            {"start": start, "end": end, "snapshot": end % cfg.snapshot_every == 0 or end == cfg.episodes}
+            for start, end in zip([0, *ends[:-1]], ends, strict=True)
+        ]
 
     def init(self, key: jax.Array, seeds=None) -> RunState:
         """A fresh run of ``seeds`` (default: 0 .. seeds-1; seed i uses fold_in(key, i))."""
