@@ -106,6 +106,7 @@ class DQN:
         self.total_episodes = total_episodes
         self.update_every = config.update_every
         self.act_uniforms = 2
+        self.update_words = config.batch_size
         self.network = MLP(
             out=N_ACTIONS, hidden=config.hidden, scale=input_scale(env) if config.scale_inputs else None
         )
@@ -190,16 +191,16 @@ class DQN:
         priority = self.new_priority(state, items, region_priority)
         return state.replace(replay=rb.replay_add(state.replay, items, priority, active))
 
-    def update(self, state: DQNState, key: jax.Array, active: jax.Array) -> DQNState:
-        """One gradient step on a minibatch (Algorithm 2 lines 9-12, Algorithm 3 lines
-        10-14) and the soft target update; no change unless active and the buffer holds a
-        batch."""
+    def update(self, state: DQNState, words: jax.Array, active: jax.Array) -> DQNState:
+        """One gradient step on a minibatch drawn with ``words`` (uint32[batch_size])
+        (Algorithm 2 lines 9-12, Algorithm 3 lines 10-14) and the soft target update; no
+        change unless active and the buffer holds a batch."""
         cfg = self.config
         replay = state.replay
         if cfg.replay == "uniform":
-            index, weight = rb.sample_uniform(replay, key, cfg.batch_size), jnp.ones(cfg.batch_size)
+            index, weight = rb.sample_uniform(replay, words), jnp.ones(cfg.batch_size)
         else:
-            index, prob = rb.sample_proportional(replay, key, cfg.batch_size)
+            index, prob = rb.sample_proportional(replay, sampling.uniform(words))
             if cfg.replay == "td":
                 beta = cfg.beta_start + (1 - cfg.beta_start) * jnp.minimum(
                     state.episodes / self.total_episodes, 1.0

@@ -14,9 +14,10 @@ never a select computed on every step). But no seed waits for another:
   snapshot boundary); the others are mid-episode and go on in the next call;
 - the driver (``dsmc.esr.Run``) takes finished seeds out of the batch.
 
-Per chunk of K steps, one PRNG call draws every uniform the steps need, and the K
-transitions reach the learner (and the records their arrays) in one write: on CPU the cost
-of a step is mostly its number of kernels (``python -m experiments.bench train``).
+Per chunk of K steps, one fused PRNG call (``sampling.split_words``) draws every uniform
+the steps need and the update's words, and the K transitions reach the learner (and the
+records their arrays) in one write: on CPU the cost of a step is mostly its number of
+kernels (``python -m experiments.bench train``).
 
 A seed's run depends on its key only: chunks are aligned to the loop's steps, the same for
 every seed, and a seed's draws come from its own key chain.
@@ -49,15 +50,17 @@ RECORDS = tuple(RECORD_DTYPES)
 
 class Learner(Protocol):
     """What the loop and the stages need of a learner (``agents.dqn.DQN``, ``agents.ppo.PPO``).
-    ``act`` gets ``act_uniforms`` uniforms in [0, 1) instead of a key (``agents.sampling``)."""
+    ``act`` gets ``act_uniforms`` uniforms in [0, 1) and ``update`` ``update_words`` uint32
+    words instead of a key (``agents.sampling``)."""
 
     update_every: int
     act_uniforms: int
+    update_words: int
 
     def init(self, key: jax.Array) -> Any: ...
     def act(self, state: Any, obs: jax.Array, u: jax.Array) -> tuple[jax.Array, dict]: ...
     def store(self, state, items: Transition, info: dict, priority, active) -> Any: ...
-    def update(self, state: Any, key: jax.Array, active: jax.Array) -> Any: ...
+    def update(self, state: Any, words: jax.Array, active: jax.Array) -> Any: ...
     def end_episode(self, state: Any, finished: jax.Array) -> Any: ...
     def policy(self, state: Any) -> Any: ...  # the greedy policy (``dsmc.policies``)
     def value(self, state: Any, obs: jax.Array) -> jax.Array: ...  # V(s)
@@ -167,12 +170,12 @@ def init_state(spec: Spec, key: jax.Array, seeds, starts: Starts, observer_init=
     init_keys, run_keys = jax.vmap(jax.random.split)(keys).transpose(1, 0)
 
     def one(init_key, run_key):
-        k_start, run_key = jax.random.split(run_key)
+        run_key, words = sampling.split_words(run_key, 1)
         return LoopState(
             learner=spec.learner.init(init_key),
             observer=None if observer_init is None else observer_init(init_key),
             starts=starts,
-            episode=fresh_episode(spec.env, starts, jax.random.uniform(k_start)),
+            episode=fresh_episode(spec.env, starts, sampling.uniform(words[0])),
             key=run_key,
             episodes=jnp.int32(0),
             steps=jnp.int32(0),
@@ -241,14 +244,14 @@ def seed_step(spec: Spec, s: LoopState, target: jax.Array, u: jax.Array):
     return s, ((item, info, s.starts.priority[item.region], moves), record)
 
 
-def chunk_end(spec: Spec, s: LoopState, stored, record, key: jax.Array) -> LoopState:
+def chunk_end(spec: Spec, s: LoopState, stored, record, words: jax.Array) -> LoopState:
     """The chunk's K transitions into the learner and its finished episodes into the
     records (one scatter each instead of one per step), then the gradient update of a seed
     that moved on the chunk's last step."""
     lstate = spec.learner.store(s.learner, *stored)
     at = record.pop("at")
     records = {k: s.records[k].at[at].set(v, mode="drop") for k, v in record.items()}
-    lstate = spec.learner.update(lstate, key, stored[-1][-1])
+    lstate = spec.learner.update(lstate, words, stored[-1][-1])
     return s.replace(learner=lstate, records=records)
 
 
@@ -265,8 +268,8 @@ def after_boundary(spec: Spec, on_boundary: Callable, s: LoopState):
     starts, key)`` and its next episode drawn from the new starts: (observer, starts, key,
     episode)."""
     observer, starts, key = on_boundary(s.learner, s.observer, s.starts, s.key, s.episodes)
-    key, k_start = jax.random.split(key)
-    return observer, starts, key, fresh_episode(spec.env, starts, jax.random.uniform(k_start))
+    key, words = sampling.split_words(key, 1)
+    return observer, starts, key, fresh_episode(spec.env, starts, sampling.uniform(words[0]))
 
 
 def handle_boundaries(spec: Spec, on_boundary: Callable, s: LoopState) -> LoopState:
@@ -292,9 +295,9 @@ def handle_boundaries(spec: Spec, on_boundary: Callable, s: LoopState) -> LoopSt
 
 def restart_waiting(spec: Spec, s: LoopState, target: jax.Array) -> LoopState:
     """A seed whose episode ended at its last target starts a fresh one (it goes on now)."""
-    key, k_start = jax.random.split(s.key)
+    key, words = sampling.split_words(s.key, 1)
     go = s.episode.waiting & (s.episodes < target)
-    fresh = fresh_episode(spec.env, s.starts, jax.random.uniform(k_start))
+    fresh = fresh_episode(spec.env, s.starts, sampling.uniform(words[0]))
     episode = jax.tree.map(lambda a, b: jnp.where(go, a, b), fresh, s.episode)
     return s.replace(episode=episode, key=jnp.where(go, key, s.key))
 
@@ -306,18 +309,22 @@ def advance(spec: Spec, on_boundary: Callable | None, s: LoopState, target: jax.
     learner, observer = spec.learner, spec.observer
     K, n_u = learner.update_every, learner.act_uniforms + 2 + (0 if observer is None else observer.uniforms)
 
+    def draw(key):
+        """A seed's next key, the chunk's uniforms [K, n_u] and the update's words."""
+        key, words = sampling.split_words(key, K * n_u + learner.update_words)
+        return key, sampling.uniform(words[: K * n_u]).reshape(K, n_u), words[K * n_u :]
+
     s = jax.vmap(functools.partial(restart_waiting, spec))(s, target)
 
     def body(carry):
         s, chunks = carry
-        keys = jax.vmap(lambda k: jax.random.split(k, 3))(s.key)
-        u = jax.vmap(lambda k: jax.random.uniform(k, (K, n_u)))(keys[:, 1])
-        s = s.replace(key=keys[:, 0])
+        key, u, update_words = jax.vmap(draw)(s.key)
+        s = s.replace(key=key)
         step = lambda s, u: jax.vmap(functools.partial(seed_step, spec))(s, target, u)
         s, (stored, record) = jax.lax.scan(step, s, u.swapaxes(0, 1), unroll=True)
         # unrolled: measured ~10% faster per gradient step on CPU; outputs [K, S, ...]
         stored, record = jax.tree.map(lambda x: x.swapaxes(0, 1), (stored, record))
-        s = jax.vmap(functools.partial(chunk_end, spec))(s, stored, record, keys[:, 2])
+        s = jax.vmap(functools.partial(chunk_end, spec))(s, stored, record, update_words)
         if on_boundary is not None:
             s = jax.lax.cond(s.due.any(), lambda s: handle_boundaries(spec, on_boundary, s), lambda s: s, s)
         return s, chunks + 1

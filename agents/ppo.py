@@ -75,6 +75,7 @@ class PPO:
         self.total_episodes = total_episodes
         self.update_every = config.update_every
         self.act_uniforms = 1
+        self.update_words = 0  # full-batch epochs: the update draws nothing
         scale = input_scale(env) if config.scale_inputs else None
         self.actor = MLP(out=N_ACTIONS, hidden=config.hidden, scale=scale)
         self.critic = MLP(out=1, hidden=config.hidden, scale=scale)
@@ -127,7 +128,7 @@ class PPO:
         rollout = jax.tree.map(lambda column, value: value.astype(column.dtype), state.rollout, items)
         return state.replace(rollout=rollout, logp=info["logp"], valid=active)
 
-    def update(self, state: PPOState, key: jax.Array, active: jax.Array) -> PPOState:
+    def update(self, state: PPOState, words: jax.Array, active: jax.Array) -> PPOState:
         """M epochs on the rollout (Algorithm 4 lines 7-14); steps of an idle seed are masked."""
         cfg, env = self.config, self.env
         item, valid = state.rollout, state.valid.astype(jnp.float32)

@@ -1,11 +1,13 @@
 """Replay memory for one agent (vmap it over seeds): a FIFO ring of compact transitions
 and, when prioritized, a sum tree over its slots.
 
-A transition is stored as (pos, vel, action, outcome with the noise bit): the next state
-is a function of those (``Racetrack.next_state``) and the observations are rebuilt by
-table lookup when sampled (``Racetrack.observation``), so a transition takes 6 bytes
-with int8 states (maps up to 127 cells a side), 10 with int16, plus 4 for its leaf in the
-sum tree and ~0.6 for the inner nodes when prioritized. ``bytes_per_transition`` says it.
+A transition is stored as one row (pos, vel, action, outcome with the noise bit): the
+next state is a function of those (``Racetrack.next_state``) and the observations are
+rebuilt by table lookup when sampled (``Racetrack.observation``), so a transition takes 6
+bytes with int8 states (maps up to 127 cells a side), 12 with int16, plus 4 for its leaf in
+the sum tree and ~0.6 for the inner nodes when prioritized. ``bytes_per_transition`` says
+it. One row rather than a column per field: a minibatch is one gather (one cache line per
+transition) and a chunk one scatter.
 
 The buffer is a ring: once full, each new transition overwrites the oldest one (and its
 leaf in the sum tree), so the buffer always holds the newest ``capacity`` transitions.
@@ -49,14 +51,9 @@ class Transition:
     region: jax.Array | None  # start region of the episode (caller's label); None when sampled
 
 
-@struct.dataclass
-class Stored:
-    """The replay's columns: what a transition needs to be rebuilt (leading capacity axis)."""
-
-    pos: jax.Array  # int8 / int16 [capacity, 2]
-    vel: jax.Array
-    action: jax.Array  # int8
-    code: jax.Array  # int8: outcome | NOISE_BIT if noisy
+# the columns of a stored row: what a transition needs to be rebuilt
+POS, VEL, ACTION, CODE = slice(0, 2), slice(2, 4), 4, 5  # CODE: outcome | NOISE_BIT if noisy
+ROW = 6
 
 
 FANOUT = 8  # children per node of the sum tree (8 measured fastest of 4, 8, 16, 32)
@@ -65,14 +62,14 @@ _UPPER = np.triu(np.ones((FANOUT, FANOUT), np.float32))  # x @ _UPPER: cumulativ
 
 @struct.dataclass
 class Replay:
-    data: Stored  # arrays with a leading capacity axis
+    rows: jax.Array  # int8 / int16 [capacity, ROW]
     size: jax.Array  # int32: transitions held (at most capacity)
     cursor: jax.Array  # int32: the slot the next transition goes to (the oldest once full)
     tree: tuple[jax.Array, ...]  # sum tree levels, leaves first, root [1] last; () if uniform
 
     @property
     def capacity(self) -> int:
-        return self.data.action.shape[-1]
+        return self.rows.shape[-2]
 
     @property
     def prioritized(self) -> bool:
@@ -80,9 +77,9 @@ class Replay:
 
 
 def bytes_per_transition(state_dtype=jnp.int8, prioritized: bool = False) -> float:
-    """Memory of one slot: its columns, plus its sum-tree leaf and share of inner nodes."""
-    columns = 4 * jnp.dtype(state_dtype).itemsize + 2
-    return columns + (4 * (1 + 1 / (FANOUT - 1)) if prioritized else 0)
+    """Memory of one slot: its row, plus its sum-tree leaf and share of inner nodes."""
+    row = ROW * jnp.dtype(state_dtype).itemsize
+    return row + (4 * (1 + 1 / (FANOUT - 1)) if prioritized else 0)
 
 
 def _level_sizes(capacity: int) -> list[int]:
@@ -98,12 +95,9 @@ def replay_init(capacity: int, state_dtype=jnp.int8, prioritized: bool = False) 
     """An empty buffer of ``capacity`` transitions (with a sum tree if ``prioritized``)."""
     if capacity < 1:
         raise ValueError(f"capacity must be positive, got {capacity}")
-    pair = jnp.zeros((capacity, 2), state_dtype)
-    data = Stored(
-        pos=pair, vel=pair, action=jnp.zeros(capacity, jnp.int8), code=jnp.zeros(capacity, jnp.int8)
-    )
+    rows = jnp.zeros((capacity, ROW), state_dtype)
     tree = tuple(jnp.zeros(n, jnp.float32) for n in _level_sizes(capacity)) if prioritized else ()
-    return Replay(data=data, size=jnp.int32(0), cursor=jnp.int32(0), tree=tree)
+    return Replay(rows=rows, size=jnp.int32(0), cursor=jnp.int32(0), tree=tree)
 
 
 def _children(level: jax.Array, parent: jax.Array) -> jax.Array:
@@ -138,40 +132,36 @@ def _inner_levels(leaves: jax.Array, capacity: int) -> tuple[jax.Array, ...]:
 def replay_add(replay: Replay, items: Transition, priorities: jax.Array, active: jax.Array) -> Replay:
     """Write the ``active`` ones of k transitions (leading axis k, k <= capacity) with their
     priorities (ignored when uniform) at the cursor, overwriting the oldest once the buffer
-    is full: one scatter per column for a whole chunk of environment steps."""
+    is full: one scatter for a whole chunk of environment steps."""
     active = jnp.asarray(active, bool)
     slot = (replay.cursor + jnp.cumsum(active) - 1) % replay.capacity
     index = jnp.where(active, slot, replay.capacity)  # out of bounds: dropped
     code = items.outcome.astype(jnp.int32) | jnp.where(items.noisy, NOISE_BIT, 0)
-    new = Stored(pos=items.pos, vel=items.vel, action=items.action, code=code)
-    data = jax.tree.map(
-        lambda column, value: column.at[index].set(value.astype(column.dtype), mode="drop"),
-        replay.data,
-        new,
-    )
+    new = jnp.concatenate([items.pos, items.vel, items.action[:, None], code[:, None]], -1)
+    rows = replay.rows.at[index].set(new.astype(replay.rows.dtype), mode="drop")
     tree = replay.tree
     if replay.prioritized:
         tree = _set_leaves(tree, index, priorities, active)
     added = active.sum(dtype=jnp.int32)
     return replay.replace(
-        data=data,
+        rows=rows,
         size=jnp.minimum(replay.size + added, replay.capacity),
         cursor=(replay.cursor + added) % replay.capacity,
         tree=tree,
     )
 
 
-def sample_uniform(replay: Replay, key: jax.Array, batch: int) -> jax.Array:
-    """int32[batch] indices drawn uniformly from the stored transitions."""
-    return sampling.below(jax.random.bits(key, (batch,)), jnp.maximum(replay.size, 1))
+def sample_uniform(replay: Replay, bits: jax.Array) -> jax.Array:
+    """int32 indices drawn uniformly from the stored transitions, one per uint32 word."""
+    return sampling.below(bits, jnp.maximum(replay.size, 1))
 
 
-def sample_proportional(replay: Replay, key: jax.Array, batch: int) -> tuple[jax.Array, jax.Array]:
+def sample_proportional(replay: Replay, u: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Indices drawn with probability priority / total (one block of FANOUT siblings per
-    level), and those probabilities."""
+    level), one per uniform u in [0, 1), and those probabilities."""
     leaves, total = replay.tree[0], replay.tree[-1][0]
-    target = jax.random.uniform(key, (batch,)) * total
-    node = jnp.zeros(batch, jnp.int32)
+    target = u * total
+    node = jnp.zeros(u.shape[0], jnp.int32)
     for level in reversed(replay.tree[:-1]):
         children = _children(level, node)
         cumulative = children @ _UPPER  # cumulative sums as one small matrix product
@@ -200,17 +190,18 @@ def newest(replay: Replay, env: Racetrack, back: int = 0) -> Transition:
 
 def gather(replay: Replay, env: Racetrack, index: jax.Array) -> Transition:
     """The transitions at ``index``, with their next states rebuilt (region: None)."""
-    item = jax.tree.map(lambda column: column[index].astype(jnp.int32), replay.data)
-    noisy = (item.code & NOISE_BIT) != 0
-    next_pos, next_vel = env.next_state(item.pos, item.vel, item.action, noisy)
+    row = replay.rows[index].astype(jnp.int32)
+    pos, vel, action, code = row[..., POS], row[..., VEL], row[..., ACTION], row[..., CODE]
+    noisy = (code & NOISE_BIT) != 0
+    next_pos, next_vel = env.next_state(pos, vel, action, noisy)
     return Transition(
-        pos=item.pos,
-        vel=item.vel,
-        action=item.action,
+        pos=pos,
+        vel=vel,
+        action=action,
         noisy=noisy,
         next_pos=next_pos,
         next_vel=next_vel,
-        outcome=item.code & ~NOISE_BIT,
+        outcome=code & ~NOISE_BIT,
         region=None,
     )
 
@@ -228,9 +219,7 @@ def pack(tree):
         axis = replay.size.ndim  # 1 under the seed axis
         n = int(np.max(np.asarray(replay.size), initial=0))
         take = lambda x: jax.lax.slice_in_dim(x, 0, n, axis=axis)
-        return replay.replace(
-            data=jax.tree.map(take, replay.data), tree=tuple(take(x) for x in replay.tree[:1])
-        )
+        return replay.replace(rows=take(replay.rows), tree=tuple(take(x) for x in replay.tree[:1]))
 
     return jax.tree.map(lambda x: cut(x) if _is_replay(x) else x, tree, is_leaf=_is_replay)
 
@@ -246,17 +235,17 @@ def unpack(packed, like):
 
         def pad(x, ref):
             if x.ndim != ref.ndim or x.shape[axis] > ref.shape[axis]:
-                raise ValueError(f"a stored replay column of shape {x.shape} does not fit {ref.shape}")
+                raise ValueError(f"a stored replay array of shape {x.shape} does not fit {ref.shape}")
             widths = [(0, 0)] * x.ndim
             widths[axis] = (0, ref.shape[axis] - x.shape[axis])
             return jnp.pad(jnp.asarray(x, ref.dtype), widths)
 
-        data = jax.tree.map(pad, small.data, full.data)
+        rows = pad(small.rows, full.rows)
         tree = ()
         if full.prioritized:
             leaves = pad(small.tree[0], full.tree[0])
             rebuild = lambda x: _inner_levels(x, full.capacity)
             tree = jax.vmap(rebuild)(leaves) if axis else rebuild(leaves)
-        return full.replace(data=data, size=small.size, cursor=small.cursor, tree=tree)
+        return full.replace(rows=rows, size=small.size, cursor=small.cursor, tree=tree)
 
     return jax.tree.map(lambda s, f: grow(s, f) if _is_replay(f) else s, packed, like, is_leaf=_is_replay)

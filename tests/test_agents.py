@@ -113,7 +113,7 @@ def test_episodes_start_where_the_caller_says_and_priorities_steer_sampling(env)
     }
     assert starts_seen == {((6, 10), (0, 1)), ((9, 20), (-1, 0))}
     assert set(np.unique(records["region"])) == {0, 1}
-    index, _ = rb.sample_proportional(replay, jax.random.key(0), 2000)
+    index, _ = rb.sample_proportional(replay, jax.random.uniform(jax.random.key(0), (2000,)))
     episode_start = data.pos[firsts][np.searchsorted(firsts, np.asarray(index), side="right") - 1]
     assert (episode_start == [6, 10]).all()  # region 1 has priority 0: never sampled
 
@@ -148,7 +148,7 @@ def test_sum_tree_samples_proportionally_and_stays_exact():
         np.testing.assert_allclose(parent[: sums.shape[0]], sums, rtol=1e-6)
         assert (parent[sums.shape[0] :] == 0).all()  # padding
     assert levels[-1][0] == pytest.approx(prio.sum(), rel=1e-5)  # no drift after many updates
-    index, prob = rb.sample_proportional(replay, jax.random.key(1), 400_000)
+    index, prob = rb.sample_proportional(replay, jax.random.uniform(jax.random.key(1), (400_000,)))
     counts = np.bincount(np.asarray(index), minlength=n)
     expected = 400_000 * leaves / leaves.sum()
     chi2 = ((counts - expected) ** 2 / np.maximum(expected, 1e-9))[expected > 0].sum()
@@ -177,11 +177,11 @@ def test_replay_ring_keeps_the_newest_transitions_in_order():
     replay = rb.replay_add(replay, chunk(4), ones, jnp.ones(4, bool))
     replay = rb.replay_add(replay, chunk(8), ones, jnp.ones(4, bool))
     assert int(replay.size) == 10 and int(replay.cursor) == 0
-    np.testing.assert_array_equal(np.asarray(replay.data.action), [0, 1, 4, 5, 6, 7, 8, 0, 1, 2])
+    np.testing.assert_array_equal(np.asarray(replay.rows[:, rb.ACTION]), [0, 1, 4, 5, 6, 7, 8, 0, 1, 2])
     replay = rb.replay_add(replay, chunk(12), ones, jnp.array([True, False, True, True]))  # wraps
     assert int(replay.size) == 10 and int(replay.cursor) == 3
     written = [0, 1, 4, 5, 6, 7, 8, 0, 1, 2, 3, 5, 6]  # every action written, in order (12 -> 3 ...)
-    in_time_order = np.roll(np.asarray(replay.data.action), -int(replay.cursor))
+    in_time_order = np.roll(np.asarray(replay.rows[:, rb.ACTION]), -int(replay.cursor))
     np.testing.assert_array_equal(in_time_order, written[-10:])  # exactly the newest ten
     assert int(rb.newest(replay, Racetrack(load_track("barto-small"))).action) == 6
 
@@ -199,7 +199,7 @@ def test_prioritized_ring_samples_proportionally_after_wrapping():
         written += 4
     np.testing.assert_array_equal(np.asarray(rb.priorities(replay)), prio)  # overwritten slots: new values
     assert float(replay.tree[-1][0]) == pytest.approx(prio.sum(), rel=1e-5)
-    index, _ = rb.sample_proportional(replay, jax.random.key(1), 200_000)
+    index, _ = rb.sample_proportional(replay, jax.random.uniform(jax.random.key(1), (200_000,)))
     counts = np.bincount(np.asarray(index), minlength=n)
     expected = 200_000 * prio / prio.sum()
     chi2 = ((counts - expected) ** 2 / expected).sum()
@@ -223,7 +223,7 @@ def test_replay_rebuilds_next_states_and_checkpoints_only_what_it_holds(env):
     assert np.asarray(item.noisy).mean() == pytest.approx(0.5, abs=0.1)
     packed = rb.pack(carry)
     kept = int(np.max(np.asarray(carry.learner.replay.size)))
-    assert packed.learner.replay.data.pos.shape == (2, kept, 2) and len(packed.learner.replay.tree) == 1
+    assert packed.learner.replay.rows.shape == (2, kept, rb.ROW) and len(packed.learner.replay.tree) == 1
     restored = rb.unpack(packed, carry)
     tree_of = lambda c: c.learner.replay.tree
     same = lambda c: c.replace(learner=c.learner.replace(replay=c.learner.replay.replace(tree=())))
@@ -291,6 +291,26 @@ def test_below_is_the_exact_high_word_of_the_product():
         assert got.min() >= 0 and got.max() < n
 
 
+def test_split_words_is_jax_threefry_and_uniform_is_jax_uniform():
+    """The loop's fused draw is jax.random's Threefry-2x32 on the counters a split uses:
+    bit for bit against jax's own implementation, for any key and length."""
+    from jax.extend.random import threefry_2x32
+
+    for seed, n in ((0, 1), (7, 9), (123, 530)):
+        key = jax.random.key(seed)
+        new_key, words = sampling.split_words(key, n)
+        m = (n + 3) // 2
+        reference = np.asarray(threefry_2x32(jax.random.key_data(key), jnp.arange(2 * m, dtype=jnp.uint32)))
+        np.testing.assert_array_equal(np.asarray(jax.random.key_data(new_key)), reference[:2])
+        np.testing.assert_array_equal(np.asarray(words), reference[2 : n + 2])
+    bits = jax.random.bits(jax.random.key(3), (1000,))
+    np.testing.assert_array_equal(
+        np.asarray(sampling.uniform(bits)), np.asarray(jax.random.uniform(jax.random.key(3), (1000,)))
+    )
+    edges = np.asarray(sampling.uniform(jnp.array([0, 2**32 - 1], jnp.uint32)))
+    assert edges[0] == 0.0 and edges[1] < 1.0
+
+
 @pytest.mark.slow
 def test_learning_goes_on_after_a_small_buffer_wraps(env):
     """A buffer far smaller than the run (the defect of a full buffer that dropped every
@@ -325,7 +345,7 @@ def test_dqnpr_sets_a_priority_once_unless_per_refresh(env):
     before = np.asarray(rb.priorities(state.replay))
     for per_refresh, changed in ((False, 0), (True, 1)):
         refresh = DQN(env, params, dataclasses.replace(config, per_refresh=per_refresh), total_episodes=60)
-        after = refresh.update(state, jax.random.key(5), jnp.bool_(True))
+        after = refresh.update(state, jax.random.bits(jax.random.key(5), (32,)), jnp.bool_(True))
         assert int(after.updates) == int(state.updates) + 1  # the gradient step was taken
         moved = (np.asarray(rb.priorities(after.replay)) != before).sum()
         assert (moved > 0) == bool(changed), moved  # refreshed: the sampled transitions' priorities

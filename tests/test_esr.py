@@ -7,7 +7,8 @@ import pytest
 
 from agents.dqn import DQNConfig
 from dsmc.esr import Run, RunConfig, train
-from dsmc.esr.stages import Evaluator, StageConfig
+from dsmc.esr.stages import Evaluator, StageConfig, rescaled_return
+from dsmc.smc import rollout_sums
 
 FAST_DQN = DQNConfig(eps_decay=0.99, capacity=1 << 16, batch_size=64)
 
@@ -136,6 +137,30 @@ def test_statistical_and_exact_engines_agree(prop):
     e_smc = np.asarray(jax.jit(smc.__call__)(policy, states, jax.random.key(0)))
     tolerance = 0.1 if prop == "grp" else 0.1
     assert (np.abs(e_exact - e_smc) <= tolerance).mean() >= 0.94
+
+
+def test_statistical_engine_runs_the_network_policy_from_its_table():
+    """The stage's rollouts look the greedy action up per state (one network pass over the
+    space); with the same key they are the runs of the network itself, episode for episode
+    (one action changed anywhere the runs go would move a state's mean return by far more
+    than the tolerance)."""
+    run = _run(method="eid", prop="return", eps=12.0, L=100, evaluation="smc")
+    lstate = jax.tree.map(lambda x: x[0], run.init(jax.random.key(1)).loop.learner)
+    policy = run.learner.policy(lstate)
+    states = jnp.arange(0, run.space.size, max(1, run.space.size // 40))
+    evaluator = Evaluator(run.env, run.env_params, run.space, run.config.stage)
+    from_table = np.asarray(jax.jit(evaluator.__call__)(policy, states, jax.random.key(0)))
+    pos, vel = jnp.asarray(run.space.pos)[states], jnp.asarray(run.space.vel)[states]
+    sums = jax.jit(
+        lambda p: rollout_sums(run.env, run.env_params, p, pos, vel, jax.random.key(0), evaluator.runs)
+    )
+    params = run.env_params
+    from_network = np.asarray(
+        rescaled_return(sums(policy)["ret"] / evaluator.runs, params.crash_reward, params.goal_reward)
+    )
+    assert len(np.unique(from_network)) > 5  # returns differ between states: every action counts
+    # the same episodes: equal up to the summation order of the two compiled programs
+    np.testing.assert_allclose(from_table, from_network, rtol=1e-4, atol=1e-7)
 
 
 def test_seed_axis_sharded_over_two_host_devices_gives_the_same_run(tmp_path):

@@ -12,6 +12,7 @@ from flax import struct
 
 from dsmc.bounds import sample_size
 from dsmc.exact import policy_values
+from dsmc.policies import TablePolicy
 from dsmc.smc import rollout_sums
 
 METHODS = ("none", "eid", "epr", "eidp", "eprp")
@@ -253,7 +254,12 @@ class Evaluator:
 
     ``smc``: ``runs`` = sample_size(eps, kappa, range) episodes per state (rollout_sums);
     ``exact``: backward induction over the track's reachable states (policy_values), then
-    a lookup; the same values up to the statistical error."""
+    a lookup; the same values up to the statistical error.
+
+    Both read the policy's action at every reachable state once per call (one network
+    pass over the space): the greedy policy is a function of the state, so the rollouts
+    look their actions up (``TablePolicy``) instead of running the network at every step
+    of every episode, which were ~runs x episode length passes per state."""
 
     def __init__(self, env, env_params, space, config: StageConfig):
         self.env, self.env_params, self.space, self.config = env, env_params, space, config
@@ -265,15 +271,17 @@ class Evaluator:
     def __call__(self, policy, state_index: jax.Array, key: jax.Array) -> jax.Array:
         """float32[N]: E(J) of the states ``state_index`` (indices into the state space)."""
         cfg, params = self.config, self.env_params
+        actions = policy(self.obs)
         if cfg.evaluation == "exact":
-            grp, ret, _ = policy_values(self.succ, self.outcome, policy(self.obs), params)
+            grp, ret, _ = policy_values(self.succ, self.outcome, actions, params)
             values = (
                 grp if cfg.prop == "grp" else rescaled_return(ret, params.crash_reward, params.goal_reward)
             )
             return values[state_index]
         pos = jnp.asarray(self.space.pos)[state_index]
         vel = jnp.asarray(self.space.vel)[state_index]
-        sums = rollout_sums(self.env, params, policy, pos, vel, key, self.runs)
+        table = TablePolicy(index=self.space.index, actions=actions)
+        sums = rollout_sums(self.env, params, table, pos, vel, key, self.runs)
         if cfg.prop == "grp":
             return sums["goal"] / self.runs
         return rescaled_return(sums["ret"] / self.runs, params.crash_reward, params.goal_reward)

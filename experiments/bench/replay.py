@@ -33,7 +33,7 @@ def run(args) -> dict:
     def ours_cycle(replay, key):
         k_prio, k_sample, k_new = jax.random.split(key, 3)
         replay = rb.replay_add(replay, chunk, jax.random.uniform(k_prio, (k,)), jnp.ones(k, bool))
-        index, _ = rb.sample_proportional(replay, k_sample, batch)
+        index, _ = rb.sample_proportional(replay, jax.random.uniform(k_sample, (batch,)))
         return rb.set_priorities(replay, index, jax.random.uniform(k_new, (batch,)))
 
     def timed(cycle, state):

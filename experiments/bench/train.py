@@ -2,9 +2,11 @@
 fraction of a 5-seed run: (a) the bare step (``agents.dqn.td_loss`` on a 512 batch, its
 gradient and the Adam step), (a5) the same with 5 seeds vmapped, per seed, (at) the bare
 step with the target network's forward pass and soft update (Algorithm 2 lines 11-14 with
-no data handling), (b) the training loop, (c) the loop with 5 seeds vmapped, per seed and
-per useful gradient step (idle seed slots count against it), (d) PPO environment steps per
-second. Interleaved rounds; medians."""
+no data handling), (at5) that with 5 seeds vmapped, per seed, (b) the training loop, (c)
+the loop with 5 seeds vmapped, per seed and per useful gradient step (idle seed slots
+count against it), (d) PPO environment steps per second. Interleaved rounds; medians.
+(b)/(at) and (c)/(at5) are the loop's cost over the same arithmetic; (a) and (a5) leave
+out the target network, which the loop must run, so (c)/(a5) is at least (at5)/(a5)."""
 
 from __future__ import annotations
 
@@ -33,21 +35,27 @@ def add_arguments(parser) -> None:
 
 
 def bare_cost(learner: DQN, updates: int, seeds: int | None, with_target: bool = False):
-    """Seconds per bare gradient step (per seed when vmapped over ``seeds``)."""
+    """Seconds per bare gradient step (per seed when vmapped over ``seeds``). Each seed has
+    its own minibatch, as in the loop: a batch shared by the seeds would let XLA merge
+    their first layers into one wide matrix product, which the loop never can."""
     config = learner.config
     batch = config.batch_size
-    obs = jax.random.normal(jax.random.key(1), (batch, 15))
-    next_obs = jax.random.normal(jax.random.key(5), (batch, 15))
-    action = jax.random.randint(jax.random.key(2), (batch,), 0, 9)
-    reward = jax.random.normal(jax.random.key(3), (batch,))
+    shape = (batch,) if seeds is None else (seeds, batch)
+    data = {
+        "obs": jax.random.normal(jax.random.key(1), (*shape, 15)),
+        "next_obs": jax.random.normal(jax.random.key(5), (*shape, 15)),
+        "action": jax.random.randint(jax.random.key(2), shape, 0, 9),
+        "reward": jax.random.normal(jax.random.key(3), shape),
+    }
     # without the target network: every target is terminal (y = r), the forward pass is cut
     terminal = jnp.full(batch, not with_target)
     weight = jnp.ones(batch)
 
-    def step(params, target_params, opt_state):
+    def step(params, target_params, opt_state, d):
         loss = lambda p: td_loss(
-            learner.q_values, p, target_params, obs, action, reward, next_obs, terminal, weight, config.gamma
-        )[0]
+            learner.q_values, p, target_params, d["obs"], d["action"], d["reward"], d["next_obs"], terminal,
+            weight, config.gamma,
+        )[0]  # fmt: skip
         updates_, opt_state = learner.optimizer.update(jax.grad(loss)(params), opt_state, params)
         params = optax.apply_updates(params, updates_)
         if with_target:
@@ -55,7 +63,7 @@ def bare_cost(learner: DQN, updates: int, seeds: int | None, with_target: bool =
         return params, target_params, opt_state
 
     step = step if seeds is None else jax.vmap(step)
-    run = jax.jit(lambda po: jax.lax.scan(lambda c, _: (step(*c), None), po, None, length=updates)[0])
+    run = jax.jit(lambda po: jax.lax.scan(lambda c, _: (step(*c, data), None), po, None, length=updates)[0])
     states = [learner.init(jax.random.key(i)) for i in range(seeds or 1)]
     po = [(st.params, st.target_params, st.opt_state) for st in states]
     po = po[0] if seeds is None else jax.tree.map(lambda *x: jnp.stack(x), *po)
@@ -125,6 +133,7 @@ def run(args) -> dict:
             "a": bare_cost(learner, args.updates, None),
             "a5": bare_cost(learner, args.updates, n_seeds),
             "at": bare_cost(learner, args.updates, None, with_target=True),
+            "at5": bare_cost(learner, args.updates, n_seeds, with_target=True),
             "b": loop_cost(env, params, learner, 1, args.block_episodes),
             "c": loop_cost(env, params, learner, n_seeds, args.block_episodes, work=work),
             "ppo_step": loop_cost(env, params, ppo, 1, args.block_episodes, per="step"),
@@ -146,6 +155,7 @@ def run(args) -> dict:
         "a_bare_gradient_step_seconds": med["a"],
         "a5_bare_gradient_step_per_seed_5_seeds": med["a5"],
         "at_gradient_step_with_target_network_seconds": med["at"],
+        "at5_gradient_step_with_target_network_per_seed_5_seeds": med["at5"],
         "b_loop_seconds_per_gradient_step": med["b"],
         "c_loop_seconds_per_gradient_step_per_seed_5_seeds": med["c"],
         "ratio_b_to_a": median_ratio(times, "b", "a"),
@@ -154,6 +164,8 @@ def run(args) -> dict:
         "ratio_c_to_a5": median_ratio(times, "c", "a5"),
         "ratio_at_to_a": median_ratio(times, "at", "a"),
         "ratio_b_to_at": median_ratio(times, "b", "at"),
+        "ratio_c_to_at5": median_ratio(times, "c", "at5"),
+        "ratio_at5_to_a5": median_ratio(times, "at5", "a5"),
         "d_ppo_env_steps_per_second": 1 / med["ppo_step"],
         # the 5-seed run's useful fraction: the timed calls of (c), and whole runs (with the
         # driver taking finished seeds out of the batch)
