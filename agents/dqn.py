@@ -200,7 +200,7 @@ class DQN:
         if cfg.replay == "uniform":
             index, weight = rb.sample_uniform(replay, words), jnp.ones(cfg.batch_size)
         else:
-            index, prob = rb.sample_proportional(replay, sampling.uniform(words))
+            index, prob = rb.sample_proportional(replay, sampling.to_uniform(words))
             if cfg.replay == "td":
                 beta = cfg.beta_start + (1 - cfg.beta_start) * jnp.minimum(
                     state.episodes / self.total_episodes, 1.0

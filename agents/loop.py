@@ -175,7 +175,7 @@ def init_state(spec: Spec, key: jax.Array, seeds, starts: Starts, observer_init=
             learner=spec.learner.init(init_key),
             observer=None if observer_init is None else observer_init(init_key),
             starts=starts,
-            episode=fresh_episode(spec.env, starts, sampling.uniform(words[0])),
+            episode=fresh_episode(spec.env, starts, sampling.to_uniform(words[0])),
             key=run_key,
             episodes=jnp.int32(0),
             steps=jnp.int32(0),
@@ -269,7 +269,7 @@ def after_boundary(spec: Spec, on_boundary: Callable, s: LoopState):
     episode)."""
     observer, starts, key = on_boundary(s.learner, s.observer, s.starts, s.key, s.episodes)
     key, words = sampling.split_words(key, 1)
-    return observer, starts, key, fresh_episode(spec.env, starts, sampling.uniform(words[0]))
+    return observer, starts, key, fresh_episode(spec.env, starts, sampling.to_uniform(words[0]))
 
 
 def handle_boundaries(spec: Spec, on_boundary: Callable, s: LoopState) -> LoopState:
@@ -297,7 +297,7 @@ def restart_waiting(spec: Spec, s: LoopState, target: jax.Array) -> LoopState:
     """A seed whose episode ended at its last target starts a fresh one (it goes on now)."""
     key, words = sampling.split_words(s.key, 1)
     go = s.episode.waiting & (s.episodes < target)
-    fresh = fresh_episode(spec.env, s.starts, sampling.uniform(words[0]))
+    fresh = fresh_episode(spec.env, s.starts, sampling.to_uniform(words[0]))
     episode = jax.tree.map(lambda a, b: jnp.where(go, a, b), fresh, s.episode)
     return s.replace(episode=episode, key=jnp.where(go, key, s.key))
 
@@ -312,7 +312,7 @@ def advance(spec: Spec, on_boundary: Callable | None, s: LoopState, target: jax.
     def draw(key):
         """A seed's next key, the chunk's uniforms [K, n_u] and the update's words."""
         key, words = sampling.split_words(key, K * n_u + learner.update_words)
-        return key, sampling.uniform(words[: K * n_u]).reshape(K, n_u), words[K * n_u :]
+        return key, sampling.to_uniform(words[: K * n_u]).reshape(K, n_u), words[K * n_u :]
 
     s = jax.vmap(functools.partial(restart_waiting, spec))(s, target)
 

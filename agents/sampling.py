@@ -3,9 +3,9 @@
 The training loop (``agents.loop``) draws all the randomness of a chunk of K environment
 steps and its gradient update (epsilon tests, random actions, noise, start regions,
 candidate coins, the minibatch) in one ``split_words`` call per seed and hands each
-consumer its uniforms in [0, 1) or its words. ``jax.random`` lowers each threefry call on
-CPU to a rolled loop of about 25 small kernels; ``split_words`` is the same Threefry-2x32
-written out round by round, elementwise, so XLA fuses it into the kernels that read the
+consumer its uniforms in [0, 1) (``to_uniform``) or its words. ``jax.random`` lowers each
+threefry call on CPU to a rolled loop of about 25 small kernels; ``split_words`` is the same
+cipher written out (``racetrack_jax.prng``), so XLA fuses it into the kernels that read the
 words and a draw costs no kernel of its own (on maze, 1 seed: ~325 kernels per chunk of 4
 steps and its update before, ~225 after; ``docs/measurements.md``).
 """
@@ -14,25 +14,10 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-_ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
-_PARITY = np.uint32(0x1BD11BDA)
+from racetrack_jax.prng import threefry2x32, to_uniform
 
-
-def threefry2x32(key: jax.Array, x0: jax.Array, x1: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Threefry-2x32 with 20 rounds (Salmon et al. 2011, the cipher of ``jax.random``'s
-    default PRNG) of the uint32 counter pairs (x0, x1) under the uint32[2] ``key``:
-    ``jax.extend.random.threefry_2x32(key, concat(x0, x1))`` as two halves, unrolled."""
-    ks = (key[0], key[1], key[0] ^ key[1] ^ _PARITY)
-    x0, x1 = x0 + ks[0], x1 + ks[1]
-    for group in range(5):
-        for r in _ROTATIONS[group % 2]:
-            x0 = x0 + x1
-            x1 = x0 ^ ((x1 << np.uint32(r)) | (x1 >> np.uint32(32 - r)))
-        x0 = x0 + ks[(group + 1) % 3]
-        x1 = x1 + ks[(group + 2) % 3] + np.uint32(group + 1)
-    return x0, x1
+__all__ = ["below", "categorical", "from_cdf", "integer", "split_words", "to_uniform"]
 
 
 def split_words(key: jax.Array, n: int) -> tuple[jax.Array, jax.Array]:
@@ -44,13 +29,6 @@ def split_words(key: jax.Array, n: int) -> tuple[jax.Array, jax.Array]:
     y0, y1 = threefry2x32(jax.random.key_data(key), count[:m], count[m:])
     words = jnp.concatenate([y0, y1])
     return jax.random.wrap_key_data(words[:2], impl=jax.random.key_impl(key)), words[2 : n + 2]
-
-
-def uniform(bits: jax.Array) -> jax.Array:
-    """float32 uniforms in [0, 1) from uint32 words (their top 23 bits as the mantissa, as
-    ``jax.random.uniform`` makes them)."""
-    mantissa = (bits >> np.uint32(9)) | np.uint32(0x3F800000)
-    return jax.lax.bitcast_convert_type(mantissa, jnp.float32) - 1.0
 
 
 def integer(u: jax.Array, n: int) -> jax.Array:

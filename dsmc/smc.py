@@ -13,7 +13,7 @@ from flax import struct
 
 from dsmc.bounds import hoeffding_half_width, sample_size
 from dsmc.policies import act, as_policy
-from racetrack_jax import CRASHED, GOAL_REACHED, STEP_CAP, EnvParams, Racetrack
+from racetrack_jax import CRASHED, GOAL_REACHED, STEP_CAP, EnvParams, Racetrack, prng
 
 GAMMA = 0.99
 METRICS = ("grp", "return")
@@ -91,7 +91,7 @@ def rollout_sums(env, params, policy, pos, vel, key, runs: int, chunk: int = DEF
     def body(carry):
         state, episode = carry["state"], carry["episode"]
         action = act(policy, env.get_obs(state), state.t)
-        noisy = env.sample_noise(jax.random.fold_in(key, carry["t"]), params, (slots,))
+        noisy = env.sample_noise(prng.fold_in(key, carry["t"]), params, (slots,))
         _, state, reward, done, _ = env.step_with_noise(state, action, noisy, params)
         ret = carry["ret"] + carry["discount"] * reward
         finished = (episode >= 0) & done

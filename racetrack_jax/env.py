@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from racetrack_jax import prng
 from racetrack_jax.track import FREE, GOAL, N_FEATURES, WALL, Track
 
 # Action a accelerates by ((a % 3) - 1, (a // 3) - 1): racetrackgym's ``Map.dict``.
@@ -168,7 +169,7 @@ class Racetrack:
 
     def sample_noise(self, key: jax.Array, params: EnvParams, shape: tuple[int, ...] = ()) -> jax.Array:
         """bool[*shape]: whether the noise replaces the action (probability ``noise_prob``)."""
-        return self.noise_event(jax.random.uniform(key, shape), params)
+        return self.noise_event(prng.uniform(key, shape), params)  # jax.random.uniform, fused
 
     def noise_event(self, u: jax.Array, params: EnvParams) -> jax.Array:
         """``sample_noise`` from given uniforms u in [0, 1)."""

@@ -291,7 +291,7 @@ def test_below_is_the_exact_high_word_of_the_product():
         assert got.min() >= 0 and got.max() < n
 
 
-def test_split_words_is_jax_threefry_and_uniform_is_jax_uniform():
+def test_split_words_enciphers_the_counters_of_a_split():
     """The loop's fused draw is jax.random's Threefry-2x32 on the counters a split uses:
     bit for bit against jax's own implementation, for any key and length."""
     from jax.extend.random import threefry_2x32
@@ -303,12 +303,6 @@ def test_split_words_is_jax_threefry_and_uniform_is_jax_uniform():
         reference = np.asarray(threefry_2x32(jax.random.key_data(key), jnp.arange(2 * m, dtype=jnp.uint32)))
         np.testing.assert_array_equal(np.asarray(jax.random.key_data(new_key)), reference[:2])
         np.testing.assert_array_equal(np.asarray(words), reference[2 : n + 2])
-    bits = jax.random.bits(jax.random.key(3), (1000,))
-    np.testing.assert_array_equal(
-        np.asarray(sampling.uniform(bits)), np.asarray(jax.random.uniform(jax.random.key(3), (1000,)))
-    )
-    edges = np.asarray(sampling.uniform(jnp.array([0, 2**32 - 1], jnp.uint32)))
-    assert edges[0] == 0.0 and edges[1] < 1.0
 
 
 @pytest.mark.slow

@@ -177,3 +177,26 @@ def test_outcome_table_equals_traced_moves(rule):
     traced = np.asarray(env.trace_move(pos, vel, params))
     np.testing.assert_array_equal(looked_up, traced)
     assert set(np.unique(looked_up)) == {RUNNING, GOAL_REACHED, CRASHED, BEYOND_BOUND}
+
+
+def test_fused_draws_are_jax_random_bit_for_bit():
+    """racetrack_jax.prng writes jax.random's default cipher out (so that XLA fuses it): the
+    same words, uniforms and folded keys, for any key, shape and datum."""
+    from racetrack_jax import prng
+
+    for seed, shape in ((0, ()), (5, (7,)), (11, (3, 5)), (2, (8192,))):
+        key = jax.random.key(seed)
+        np.testing.assert_array_equal(
+            np.asarray(prng.bits(key, shape)), np.asarray(jax.random.bits(key, shape))
+        )
+        np.testing.assert_array_equal(
+            np.asarray(prng.uniform(key, shape)), np.asarray(jax.random.uniform(key, shape))
+        )
+    key = jax.random.key(3)
+    for data in (0, 1, 17, 2**31 + 5):
+        np.testing.assert_array_equal(
+            np.asarray(jax.random.key_data(prng.fold_in(key, data))),
+            np.asarray(jax.random.key_data(jax.random.fold_in(key, data))),
+        )
+    edges = np.asarray(prng.to_uniform(jnp.array([0, 2**32 - 1], jnp.uint32)))
+    assert edges[0] == 0.0 and edges[1] < 1.0
