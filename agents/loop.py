@@ -159,6 +159,12 @@ def fresh_episode(env: Racetrack, starts: Starts, u: jax.Array) -> Episode:
     )
 
 
+def next_episode(env: Racetrack, starts: Starts, key: jax.Array) -> tuple[jax.Array, Episode]:
+    """(the key after one draw, a fresh episode from ``starts`` drawn with it)."""
+    key, words = sampling.split_words(key, 1)
+    return key, fresh_episode(env, starts, sampling.to_uniform(words[0]))
+
+
 def seed_keys(key: jax.Array, seeds) -> jax.Array:
     """Seed i's key is fold_in(key, i): a seed's run does not depend on the others."""
     return jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.asarray(seeds, jnp.int32))
@@ -170,12 +176,12 @@ def init_state(spec: Spec, key: jax.Array, seeds, starts: Starts, observer_init=
     init_keys, run_keys = jax.vmap(jax.random.split)(keys).transpose(1, 0)
 
     def one(init_key, run_key):
-        run_key, words = sampling.split_words(run_key, 1)
+        run_key, episode = next_episode(spec.env, starts, run_key)
         return LoopState(
             learner=spec.learner.init(init_key),
             observer=None if observer_init is None else observer_init(init_key),
             starts=starts,
-            episode=fresh_episode(spec.env, starts, sampling.to_uniform(words[0])),
+            episode=episode,
             key=run_key,
             episodes=jnp.int32(0),
             steps=jnp.int32(0),
@@ -268,8 +274,8 @@ def after_boundary(spec: Spec, on_boundary: Callable, s: LoopState):
     starts, key)`` and its next episode drawn from the new starts: (observer, starts, key,
     episode)."""
     observer, starts, key = on_boundary(s.learner, s.observer, s.starts, s.key, s.episodes)
-    key, words = sampling.split_words(key, 1)
-    return observer, starts, key, fresh_episode(spec.env, starts, sampling.to_uniform(words[0]))
+    key, episode = next_episode(spec.env, starts, key)
+    return observer, starts, key, episode
 
 
 def handle_boundaries(spec: Spec, on_boundary: Callable, s: LoopState) -> LoopState:
@@ -295,9 +301,8 @@ def handle_boundaries(spec: Spec, on_boundary: Callable, s: LoopState) -> LoopSt
 
 def restart_waiting(spec: Spec, s: LoopState, target: jax.Array) -> LoopState:
     """A seed whose episode ended at its last target starts a fresh one (it goes on now)."""
-    key, words = sampling.split_words(s.key, 1)
+    key, fresh = next_episode(spec.env, s.starts, s.key)
     go = s.episode.waiting & (s.episodes < target)
-    fresh = fresh_episode(spec.env, s.starts, sampling.to_uniform(words[0]))
     episode = jax.tree.map(lambda a, b: jnp.where(go, a, b), fresh, s.episode)
     return s.replace(episode=episode, key=jnp.where(go, key, s.key))
 

@@ -1,9 +1,9 @@
 """``jax.random``'s default draws (Threefry-2x32, partitionable counters) written out round
 by round, bit for bit the same values: ``bits``, ``uniform``, ``fold_in``.
 
-Why: on CPU, JAX lowers each threefry call to a rolled loop of about 25 small kernels, which
-costs more than the environment step that uses it; written out elementwise, XLA fuses the
-cipher into the kernels that read its output (on an accelerator too). The equality with
+Why: on CPU, JAX lowers each threefry call to a rolled loop of about 25 small kernels;
+written out elementwise, XLA fuses the cipher into the kernels that read its output (on an
+accelerator too). One SMC stage on maze (30 states x 738 runs) measured 14.1 -> 11.9 ms. The equality with
 ``jax.random`` holds under its default ``jax_threefry_partitionable = True``
 (tests/test_env.py checks it).
 """
