@@ -110,7 +110,9 @@ class DQN:
         self.network = MLP(
             out=N_ACTIONS, hidden=config.hidden, scale=input_scale(env) if config.scale_inputs else None
         )
-        self.optimizer = optax.adam(config.lr)
+        # Adam over the parameters raveled into one vector: the same arithmetic, one kernel
+        # per Adam quantity instead of one per layer's weight and bias (bench train counts them)
+        self.optimizer = optax.flatten(optax.adam(config.lr))
         height, width = env.track.shape
         # the int8 bound: a position lies in [0, side) and a velocity within +-max_speed; the
         # margin keeps pos + vel (the next position rebuilt before its collision check) in range
@@ -217,7 +219,6 @@ class DQN:
         (loss, (td, q_sa)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
         updates, opt_state = self.optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        target_params = optax.incremental_update(params, state.target_params, cfg.tau)
         ready = active & (replay.size >= cfg.batch_size)
         if cfg.replay == "td" and cfg.per_refresh:
             fresh = (jnp.abs(td) + cfg.per_eps) ** cfg.per_alpha
@@ -225,6 +226,12 @@ class DQN:
         cells = self.env.track.cell_index(item.pos)
         # select only the small parts: a select over the buffer would copy it every update
         keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ready, a, b), new, old)
+        # the barrier: the soft update reads the kept parameters instead of recomputing them
+        # from the old ones, so the old ones are dead and the update runs in place (no copy)
+        params = jax.lax.optimization_barrier(keep(params, state.params))
+        target_params = keep(
+            optax.incremental_update(params, state.target_params, cfg.tau), state.target_params
+        )
         m = state.metrics
         metrics = LearnerMetrics(
             loss_sum=m.loss_sum + jnp.where(ready, loss, 0.0),
@@ -232,8 +239,8 @@ class DQN:
             q_abs_max=jnp.where(ready, jnp.maximum(m.q_abs_max, jnp.abs(q_sa).max()), m.q_abs_max),
         )
         return state.replace(
-            params=keep(params, state.params),
-            target_params=keep(target_params, state.target_params),
+            params=params,
+            target_params=target_params,
             opt_state=keep(opt_state, state.opt_state),
             replay=replay,
             considered=state.considered.at[cells].add(ready.astype(jnp.int32)),

@@ -17,7 +17,8 @@ never a select computed on every step). But no seed waits for another:
 Per chunk of K steps, one fused PRNG call (``sampling.split_words``) draws every uniform
 the steps need and the update's words, and the K transitions reach the learner (and the
 records their arrays) in one write: on CPU the cost of a step is mostly its number of
-kernels (``python -m experiments.bench train``).
+kernels (``python -m experiments.bench train`` counts them). The parts of a chunk carry
+the names ``draw``, ``env_step``, ``store`` and ``update`` in profiles.
 
 A seed's run depends on its key only: chunks are aligned to the loop's steps, the same for
 every seed, and a seed's draws come from its own key chain.
@@ -254,10 +255,12 @@ def chunk_end(spec: Spec, s: LoopState, stored, record, words: jax.Array) -> Loo
     """The chunk's K transitions into the learner and its finished episodes into the
     records (one scatter each instead of one per step), then the gradient update of a seed
     that moved on the chunk's last step."""
-    lstate = spec.learner.store(s.learner, *stored)
-    at = record.pop("at")
-    records = {k: s.records[k].at[at].set(v, mode="drop") for k, v in record.items()}
-    lstate = spec.learner.update(lstate, words, stored[-1][-1])
+    with jax.named_scope("store"):
+        lstate = spec.learner.store(s.learner, *stored)
+        at = record.pop("at")
+        records = {k: s.records[k].at[at].set(v, mode="drop") for k, v in record.items()}
+    with jax.named_scope("update"):
+        lstate = spec.learner.update(lstate, words, stored[-1][-1])
     return s.replace(learner=lstate, records=records)
 
 
@@ -323,9 +326,12 @@ def advance(spec: Spec, on_boundary: Callable | None, s: LoopState, target: jax.
 
     def body(carry):
         s, chunks = carry
-        key, u, update_words = jax.vmap(draw)(s.key)
+        with jax.named_scope("draw"):
+            key, u, update_words = jax.vmap(draw)(s.key)
         s = s.replace(key=key)
-        step = lambda s, u: jax.vmap(functools.partial(seed_step, spec))(s, target, u)
+        step = jax.named_scope("env_step")(
+            lambda s, u: jax.vmap(functools.partial(seed_step, spec))(s, target, u)
+        )
         s, (stored, record) = jax.lax.scan(step, s, u.swapaxes(0, 1), unroll=True)
         # unrolled: measured ~10% faster per gradient step on CPU; outputs [K, S, ...]
         stored, record = jax.tree.map(lambda x: x.swapaxes(0, 1), (stored, record))

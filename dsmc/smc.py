@@ -12,8 +12,8 @@ import numpy as np
 from flax import struct
 
 from dsmc.bounds import hoeffding_half_width, sample_size
-from dsmc.policies import act, as_policy
-from racetrack_jax import CRASHED, GOAL_REACHED, STEP_CAP, EnvParams, Racetrack, prng
+from dsmc.policies import act, as_policy, is_timed
+from racetrack_jax import CRASHED, GOAL_REACHED, NOOP_ACTION, RUNNING, STEP_CAP, EnvParams, Racetrack, prng
 
 GAMMA = 0.99
 METRICS = ("grp", "return")
@@ -72,11 +72,19 @@ def rollout_sums(env, params, policy, pos, vel, key, runs: int, chunk: int = DEF
     state e // runs), so finished episodes cost nothing and the loop ends when the last
     episode does. Memory is the pool, about ``chunk`` x (120 bytes + the policy's
     activations) (1 MiB + activations at the default 2^13), plus 24 bytes per state.
+
+    A standstill ends at once: at rest, a stationary policy that chooses the no-op stays in
+    its state whatever the noise does (the noise replaces an action by the no-op), so the
+    episode can only reach the step cap, earning nothing on the way when the step reward
+    is 0. Such an episode is recorded as capped after ``max_steps`` steps, as stepping it
+    out would record it, without the steps (early in training most greedy policies stand
+    still at the start, and every run from there took ``max_steps`` steps).
     Returns dict of float32[N]: goal, crash, cap, ret, ret_sq, length.
     """
     n_states = pos.shape[0]
     total = n_states * runs
     slots = min(chunk, total)
+    stationary = not is_timed(policy)  # a timed policy may leave a state it stood in
     chex.assert_shape([pos, vel], (n_states, 2))
 
     def fresh(episode):
@@ -92,7 +100,15 @@ def rollout_sums(env, params, policy, pos, vel, key, runs: int, chunk: int = DEF
         state, episode = carry["state"], carry["episode"]
         action = act(policy, env.get_obs(state), state.t)
         noisy = env.sample_noise(prng.fold_in(key, carry["t"]), params, (slots,))
+        stands = stationary & (params.step_reward == 0) & (action == NOOP_ACTION) & (state.vel == 0).all(-1)
         _, state, reward, done, _ = env.step_with_noise(state, action, noisy, params)
+        stands = stands & (state.outcome == RUNNING)
+        state = state.replace(
+            t=jnp.where(stands, params.max_steps, state.t),
+            outcome=jnp.where(stands, STEP_CAP, state.outcome),
+            done=state.done | stands,
+        )
+        done = done | stands
         ret = carry["ret"] + carry["discount"] * reward
         finished = (episode >= 0) & done
         results = (

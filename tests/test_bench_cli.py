@@ -41,3 +41,17 @@ def test_scaling_experiment_refuses_a_bad_budget():
     with pytest.raises(SystemExit) as exc:
         scaling.main(["--episodes", "150"])
     assert exc.value.code == 2
+
+
+def test_kernels_per_iteration_counts_the_loop_body():
+    import jax
+    import jax.numpy as jnp
+
+    from experiments.bench.harness import kernels_per_iteration
+
+    x = jnp.ones((64, 64))
+    compiled = lambda f: kernels_per_iteration(jax.jit(f).lower(x).compile())
+    one = compiled(lambda x: jax.lax.fori_loop(0, 10, lambda i, x: x * 2.0, x))
+    more = compiled(lambda x: jax.lax.fori_loop(0, 10, lambda i, x: jnp.sort(x @ x, axis=0) + x.sum(), x))
+    assert compiled(lambda x: x @ x) == 0  # no loop
+    assert 1 <= one < more

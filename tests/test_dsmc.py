@@ -134,6 +134,52 @@ def test_evaluate_agrees_with_exact_within_eps():
     assert (ret_err <= dsmc.hoeffding_half_width(result.runs, kappa, 120.0)).mean() >= 1 - kappa - 0.01
 
 
+def test_a_standstill_is_recorded_as_stepping_it_out_would():
+    """At rest, a stationary no-op can only reach the step cap: the engine ends such an
+    episode at once with the records of stepping it out (capped, max_steps long, return
+    0), and only then: not with a step reward to collect, nor for a plan that moves later."""
+    env = Racetrack(load_track("maze"))
+    params = EnvParams(noise_prob=0.25)
+    best = dsmc.optimal(env, params)
+    go = best.return_policy
+    # stand still at rest in the upper half of the map, else the optimal return policy
+    space, half = state_space(env), env.track.shape[0] // 2
+    at_rest_above = (space.pos[:, 0] < half) & (space.vel == 0).all(-1)
+    actions = jnp.where(jnp.asarray(at_rest_above), 4, go.actions)
+    policy = dsmc.TablePolicy(index=go.index, actions=actions)
+    pos, vel = dsmc.free_states(env)
+    eps, kappa = 0.1, 0.05
+    result = dsmc.evaluate(env, params, policy, pos, vel, jax.random.key(0), eps=eps, kappa=kappa)
+    truth = dsmc.exact(env, params, policy)
+    grp = np.asarray(truth.grp_at(pos, vel))
+    assert (np.abs(np.asarray(result.grp) - grp) <= eps).mean() >= 1 - kappa - 0.01
+    stands = pos[:, 0] < half
+    assert stands.any() and (~stands).any() and grp[~stands].max() > 0.5
+    np.testing.assert_array_equal(result.cap_prob[stands], 1.0)
+    np.testing.assert_array_equal(result.mean_length[stands], params.max_steps)
+    np.testing.assert_array_equal(result.mean_return[stands], 0.0)
+    ret_err = np.abs(np.asarray(result.mean_return) - np.asarray(truth.return_at(pos, vel)))
+    assert (ret_err <= dsmc.hoeffding_half_width(result.runs, kappa, 120.0)).mean() >= 1 - kappa - 0.01
+
+    # a step reward is collected step by step up to the cap (whose step earns 0)
+    costly = EnvParams(noise_prob=0.25, step_reward=-1.0)
+    start, rest = dsmc.start_states(env)
+    still = dsmc.evaluate(
+        env, costly, lambda obs: jnp.full(obs.shape[:-1], 4), start, rest, jax.random.key(0), runs=8
+    )
+    np.testing.assert_allclose(still.mean_return, -(1 - GAMMA**99) / (1 - GAMMA), rtol=1e-5)
+    np.testing.assert_array_equal(still.mean_length, params.max_steps)
+
+    # a timed plan that waits one step at the start, then drives, is not cut short
+    wait = dsmc.TimedTablePolicy(
+        index=go.index, actions=jnp.stack([jnp.full_like(go.actions, 4), go.actions])
+    )
+    waited = dsmc.evaluate(env, params, wait, start, rest, jax.random.key(0), runs=300)
+    driven = np.asarray(dsmc.exact(env, params, go).grp_at(start, rest))
+    assert float(waited.cap_prob.max()) < 0.5
+    np.testing.assert_allclose(waited.grp, driven, atol=0.1)
+
+
 def test_evaluate_is_deterministic_and_keys_are_independent():
     env = Racetrack(load_track("barto-small"))
     params = EnvParams(noise_prob=0.5)

@@ -10,7 +10,7 @@ import numpy as np
 
 import dsmc
 from experiments.bench.harness import median_time, reference_env
-from racetrack_jax import EnvParams, Racetrack, load_track
+from racetrack_jax import NOOP_ACTION, EnvParams, Racetrack, load_track
 
 
 def add_arguments(parser) -> None:
@@ -49,7 +49,10 @@ def run(args) -> dict:
         ref.reset_to_state(cell, np.zeros(2, np.int32))
         for _ in range(params.max_steps):
             state = (tuple(int(x) for x in ref.position), tuple(int(x) for x in ref.velocity))
-            _, _, done = ref.step(lookup[state])
+            action = lookup[state]
+            if action == NOOP_ACTION and state[1] == (0, 0):
+                break  # a standstill, which our engine ends at once too (dsmc.smc.rollout_sums)
+            _, _, done = ref.step(action)
             steps += 1
             if done:
                 break

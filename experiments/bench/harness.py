@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import platform
+import re
 import statistics
 import time
 from collections.abc import Callable
@@ -62,6 +63,26 @@ def interleaved(fns: dict[str, Callable[[], float]], repeats: int) -> dict[str, 
 def median_ratio(times: dict[str, list[float]], top: str, bottom: str) -> float:
     """The median over rounds of top / bottom (per-round ratios, see ``interleaved``)."""
     return statistics.median(t / b for t, b in zip(times[top], times[bottom], strict=True))
+
+
+_LAUNCH_NOTHING = {"parameter", "get-tuple-element", "tuple", "bitcast", "constant"}
+
+
+def kernels_per_iteration(compiled) -> int:
+    """The kernels one iteration of a compiled program's largest loop runs: the
+    instructions of its while bodies in the optimised HLO, less those that launch nothing
+    (parameters, tuples, bitcasts, constants); a nested loop or branch counts once. Unlike
+    a time it does not drift with the machine's load, and on CPU each kernel has a fixed
+    cost of about a microsecond, so it tracks the loop's overhead."""
+    text = compiled.as_text()
+    bodies = set(re.findall(r"\bbody=%([\w.\-]+)", text))
+    counts = [0]
+    for block in re.split(r"\n(?=\S)", text):
+        name = re.match(r"%([\w.\-]+) ", block)
+        if name and name.group(1) in bodies:
+            ops = re.findall(r"^\s*(?:ROOT )?%[\w.\-]+ = (?:\(.*?\)|\S+) ([a-z][\w\-]*)\(", block, re.M)
+            counts.append(sum(op not in _LAUNCH_NOTHING for op in ops))
+    return max(counts)
 
 
 def write_result(name: str, result: dict, out: Path) -> Path:

@@ -5,6 +5,8 @@ step with the target network's forward pass and soft update (Algorithm 2 lines 1
 no data handling), (at5) that with 5 seeds vmapped, per seed, (b) the training loop, (c)
 the loop with 5 seeds vmapped, per seed and per useful gradient step (idle seed slots
 count against it), (d) PPO environment steps per second. Interleaved rounds; medians.
+The kernels per iteration of (at) and of the loop's chunk (4 steps and the update) are
+counted in the compiled programs: a figure that does not drift with the machine's load.
 (b)/(at) and (c)/(at5) are the loop's cost over the same arithmetic; (a) and (a5) leave
 out the target network, which the loop must run, so (c)/(a5) is at least (at5)/(a5)."""
 
@@ -22,7 +24,7 @@ from agents import replay as rb
 from agents.dqn import DQN, DQNConfig, td_loss
 from agents.loop import Spec, advance, default_starts, init_state
 from agents.ppo import PPO, PPOConfig
-from experiments.bench.harness import interleaved, median_ratio
+from experiments.bench.harness import interleaved, kernels_per_iteration, median_ratio
 from racetrack_jax import EnvParams, Racetrack, load_track
 
 
@@ -35,7 +37,8 @@ def add_arguments(parser) -> None:
 
 
 def bare_cost(learner: DQN, updates: int, seeds: int | None, with_target: bool = False):
-    """Seconds per bare gradient step (per seed when vmapped over ``seeds``). Each seed has
+    """(a function timing the seconds per bare gradient step, per seed when vmapped over
+    ``seeds``; the kernels of one step). Each seed has
     its own minibatch, as in the loop: a batch shared by the seeds would let XLA merge
     their first layers into one wide matrix product, which the loop never can."""
     config = learner.config
@@ -68,22 +71,25 @@ def bare_cost(learner: DQN, updates: int, seeds: int | None, with_target: bool =
     po = [(st.params, st.target_params, st.opt_state) for st in states]
     po = po[0] if seeds is None else jax.tree.map(lambda *x: jnp.stack(x), *po)
     jax.block_until_ready(run(po))
+    kernels = kernels_per_iteration(run.lower(po).compile())
 
     def once():
         start = time.perf_counter()
         jax.block_until_ready(run(po))
         return (time.perf_counter() - start) / updates / (seeds or 1)
 
-    return once
+    return once, kernels
 
 
 def loop_cost(env, params, learner, seeds: int, block_episodes: int, per: str = "update", work=None):
-    """Seconds per useful gradient step per seed (or per environment step) of the loop,
-    warmed up so that the buffer holds batches; the state is donated, as in real runs.
-    Each call steps until a seed has finished ``block_episodes`` more episodes."""
+    """(a function timing the seconds per useful gradient step per seed, or per
+    environment step, of the loop; the kernels of one chunk), warmed up so that the buffer
+    holds batches; the state is donated, as in real runs. Each call steps until a seed has
+    finished ``block_episodes`` more episodes."""
     spec = Spec(env=env, params=params, learner=learner, observer=None, block=None, total=1)
     call = jax.jit(lambda s, t: advance(spec, None, s, t), donate_argnums=0)
     holder = {"state": init_state(spec, jax.random.key(4), range(seeds), default_starts(env, params))}
+    kernels = kernels_per_iteration(call.lower(holder["state"], holder["state"].episodes).compile())
 
     def go():
         state = holder["state"]
@@ -102,7 +108,7 @@ def loop_cost(env, params, learner, seeds: int, block_episodes: int, per: str = 
             work.append((useful, computed))
         return seconds / useful if per == "step" else seconds / (useful / learner.update_every)
 
-    return once
+    return once, kernels
 
 
 def run_useful_fraction(map_name: str, noise: float, episodes: int, seeds: int, method: str) -> float:
@@ -128,18 +134,17 @@ def run(args) -> dict:
     n_seeds = 5
     ppo = PPO(env, params, PPOConfig(), total_episodes=100_000)
     work = []
-    times = interleaved(
-        {
-            "a": bare_cost(learner, args.updates, None),
-            "a5": bare_cost(learner, args.updates, n_seeds),
-            "at": bare_cost(learner, args.updates, None, with_target=True),
-            "at5": bare_cost(learner, args.updates, n_seeds, with_target=True),
-            "b": loop_cost(env, params, learner, 1, args.block_episodes),
-            "c": loop_cost(env, params, learner, n_seeds, args.block_episodes, work=work),
-            "ppo_step": loop_cost(env, params, ppo, 1, args.block_episodes, per="step"),
-        },
-        args.repeats,
-    )
+    measured = {
+        "a": bare_cost(learner, args.updates, None),
+        "a5": bare_cost(learner, args.updates, n_seeds),
+        "at": bare_cost(learner, args.updates, None, with_target=True),
+        "at5": bare_cost(learner, args.updates, n_seeds, with_target=True),
+        "b": loop_cost(env, params, learner, 1, args.block_episodes),
+        "c": loop_cost(env, params, learner, n_seeds, args.block_episodes, work=work),
+        "ppo_step": loop_cost(env, params, ppo, 1, args.block_episodes, per="step"),
+    }
+    kernels = {name: k for name, (_, k) in measured.items()}
+    times = interleaved({name: once for name, (once, _) in measured.items()}, args.repeats)
     med = {name: statistics.median(t) for name, t in times.items()}
     fractions = {
         f"useful_fraction_{method}_{s}_seeds_{args.run_episodes}_episodes": run_useful_fraction(
@@ -167,6 +172,9 @@ def run(args) -> dict:
         "ratio_c_to_at5": median_ratio(times, "c", "at5"),
         "ratio_at5_to_a5": median_ratio(times, "at5", "a5"),
         "d_ppo_env_steps_per_second": 1 / med["ppo_step"],
+        "kernels_at_per_step": kernels["at"],
+        "kernels_b_per_chunk": kernels["b"],
+        "kernels_c_per_chunk_5_seeds": kernels["c"],
         # the 5-seed run's useful fraction: the timed calls of (c), and whole runs (with the
         # driver taking finished seeds out of the batch)
         "useful_fraction_5_seeds": fractions[f"useful_fraction_none_5_seeds_{args.run_episodes}_episodes"],
