@@ -52,9 +52,11 @@ def below(bits: jax.Array, n: jax.Array) -> jax.Array:
 def from_cdf(cdf: jax.Array, u: jax.Array) -> jax.Array:
     """int32 index i with probability (cdf[i] - cdf[i-1]) / cdf[-1] (inverse CDF of the
     non-decreasing ``cdf``, float[R]) from a uniform u; never an entry of zero weight, even
-    where rounding puts u * cdf[-1] at cdf[-1]."""
-    last = jnp.searchsorted(cdf, cdf[-1], side="left")  # the last entry of positive weight
-    index = jnp.searchsorted(cdf, u * cdf[-1], side="right", method="scan_unrolled")
+    where rounding puts u * cdf[-1] at cdf[-1]. Both searches compare against every entry:
+    one fused kernel each, where a binary search is one small kernel per halving (on CPU a
+    kernel's fixed cost outweighs R comparisons; the training loop draws a region every step)."""
+    last = jnp.searchsorted(cdf, cdf[-1], side="left", method="compare_all")  # last positive weight
+    index = jnp.searchsorted(cdf, u * cdf[-1], side="right", method="compare_all")
     return jnp.minimum(index, last).astype(jnp.int32)
 
 

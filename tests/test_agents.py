@@ -278,6 +278,15 @@ def test_sampling_from_uniforms_follows_its_distribution():
     expected = 200_000 * np.asarray(weights) / float(weights.sum())
     np.testing.assert_allclose(counts[[1, 3, 4]], expected[[1, 3, 4]], rtol=0.02)
     assert int(sampling.categorical(weights, jnp.float32(np.nextafter(1, 0)))) == 4  # never a 0 weight
+    # a long table (random restart: every free cell) gives numpy's inverse-CDF index
+    rng = np.random.default_rng(0)
+    many = np.where(rng.random(1000) < 0.3, 0.0, rng.random(1000)).astype(np.float32)
+    many[-5:] = 0.0
+    cdf = np.cumsum(many, dtype=np.float32)
+    got = np.asarray(jax.vmap(lambda u: sampling.from_cdf(jnp.asarray(cdf), u))(u[:5000]))
+    last = np.flatnonzero(many)[-1]
+    want = np.minimum(np.searchsorted(cdf, np.asarray(u[:5000]) * cdf[-1], side="right"), last)
+    np.testing.assert_array_equal(got, want)
     ints = np.asarray(sampling.integer(u, 9))
     assert ints.min() == 0 and ints.max() == 8
     np.testing.assert_allclose(np.bincount(ints) / 200_000, 1 / 9, atol=0.005)
