@@ -6,8 +6,8 @@ candidate coins, the minibatch) in one ``split_words`` call per seed and hands e
 consumer its uniforms in [0, 1) (``to_uniform``) or its words. ``jax.random`` lowers each
 threefry call on CPU to a rolled loop of about 25 small kernels; ``split_words`` is the same
 cipher written out (``racetrack_jax.prng``), so XLA fuses it into the kernels that read the
-words and a draw costs no kernel of its own (on maze, 1 seed: ~325 kernels per chunk of 4
-steps and its update before, ~225 after; ``docs/measurements.md``).
+words and a draw costs no kernel of its own (the kernel counts are in
+``docs/measurements.md``).
 """
 
 from __future__ import annotations
