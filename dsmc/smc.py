@@ -101,14 +101,14 @@ def rollout_sums(env, params, policy, pos, vel, key, runs: int, chunk: int = DEF
         action = act(policy, env.get_obs(state), state.t)
         noisy = env.sample_noise(prng.fold_in(key, carry["t"]), params, (slots,))
         stands = stationary & (params.step_reward == 0) & (action == NOOP_ACTION) & (state.vel == 0).all(-1)
-        _, state, reward, done, _ = env.step_with_noise(state, action, noisy, params)
+        _, state, reward, _, _ = env.step_with_noise(state, action, noisy, params)
         stands = stands & (state.outcome == RUNNING)
         state = state.replace(
             t=jnp.where(stands, params.max_steps, state.t),
             outcome=jnp.where(stands, STEP_CAP, state.outcome),
             done=state.done | stands,
         )
-        done = done | stands
+        done = state.done
         ret = carry["ret"] + carry["discount"] * reward
         finished = (episode >= 0) & done
         results = (

@@ -9,7 +9,7 @@ import pytest
 import dsmc
 from dsmc import heatmap
 from dsmc.exact import state_space
-from racetrack_jax import GOAL_REACHED, EnvParams, Racetrack, load_track
+from racetrack_jax import GOAL_REACHED, NOOP_ACTION, EnvParams, Racetrack, load_track
 from racetrack_jax.track import Track, compute_features, parse_track_text
 
 GAMMA = 0.99
@@ -145,7 +145,7 @@ def test_a_standstill_is_recorded_as_stepping_it_out_would():
     # stand still at rest in the upper half of the map, else the optimal return policy
     space, half = state_space(env), env.track.shape[0] // 2
     at_rest_above = (space.pos[:, 0] < half) & (space.vel == 0).all(-1)
-    actions = jnp.where(jnp.asarray(at_rest_above), 4, go.actions)
+    actions = jnp.where(jnp.asarray(at_rest_above), NOOP_ACTION, go.actions)
     policy = dsmc.TablePolicy(index=go.index, actions=actions)
     pos, vel = dsmc.free_states(env)
     eps, kappa = 0.1, 0.05
@@ -165,14 +165,14 @@ def test_a_standstill_is_recorded_as_stepping_it_out_would():
     costly = EnvParams(noise_prob=0.25, step_reward=-1.0)
     start, rest = dsmc.start_states(env)
     still = dsmc.evaluate(
-        env, costly, lambda obs: jnp.full(obs.shape[:-1], 4), start, rest, jax.random.key(0), runs=8
+        env, costly, lambda obs: jnp.full(obs.shape[:-1], NOOP_ACTION), start, rest, jax.random.key(0), runs=8
     )
     np.testing.assert_allclose(still.mean_return, -(1 - GAMMA**99) / (1 - GAMMA), rtol=1e-5)
     np.testing.assert_array_equal(still.mean_length, params.max_steps)
 
     # a timed plan that waits one step at the start, then drives, is not cut short
     wait = dsmc.TimedTablePolicy(
-        index=go.index, actions=jnp.stack([jnp.full_like(go.actions, 4), go.actions])
+        index=go.index, actions=jnp.stack([jnp.full_like(go.actions, NOOP_ACTION), go.actions])
     )
     waited = dsmc.evaluate(env, params, wait, start, rest, jax.random.key(0), runs=300)
     driven = np.asarray(dsmc.exact(env, params, go).grp_at(start, rest))

@@ -70,8 +70,9 @@ def bare_cost(learner: DQN, updates: int, seeds: int | None, with_target: bool =
     states = [learner.init(jax.random.key(i)) for i in range(seeds or 1)]
     po = [(st.params, st.target_params, st.opt_state) for st in states]
     po = po[0] if seeds is None else jax.tree.map(lambda *x: jnp.stack(x), *po)
+    run = run.lower(po).compile()  # compiled once: timed, and its kernels counted
+    kernels = kernels_per_iteration(run)
     jax.block_until_ready(run(po))
-    kernels = kernels_per_iteration(run.lower(po).compile())
 
     def once():
         start = time.perf_counter()
@@ -87,9 +88,10 @@ def loop_cost(env, params, learner, seeds: int, block_episodes: int, per: str = 
     holds batches; the state is donated, as in real runs. Each call steps until a seed has
     finished ``block_episodes`` more episodes."""
     spec = Spec(env=env, params=params, learner=learner, observer=None, block=None, total=1)
-    call = jax.jit(lambda s, t: advance(spec, None, s, t), donate_argnums=0)
     holder = {"state": init_state(spec, jax.random.key(4), range(seeds), default_starts(env, params))}
-    kernels = kernels_per_iteration(call.lower(holder["state"], holder["state"].episodes).compile())
+    call = jax.jit(lambda s, t: advance(spec, None, s, t), donate_argnums=0)
+    call = call.lower(holder["state"], holder["state"].episodes).compile()  # timed, and counted
+    kernels = kernels_per_iteration(call)
 
     def go():
         state = holder["state"]
