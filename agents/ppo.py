@@ -22,7 +22,9 @@ from racetrack_jax import N_ACTIONS, OBS_SIZE, RUNNING, EnvParams, Racetrack, is
 @dataclasses.dataclass(frozen=True)
 class PPOConfig:
     """Appendix A.1 defaults: K = 4, M = 4, clip 0.2, GAE lambda 0.9, gamma 0.99, Adam
-    actor 5e-4 and critic 1e-3, entropy weight 1e-3."""
+    actor 5e-4 and critic 1e-3, entropy weight 1e-3. ``cap_terminal`` (default on, as for
+    DQN): the step-cap transition is terminal, no bootstrap from its next state (the thesis:
+    after 100 steps the agent "earns a reward of 0, and the episode ends")."""
 
     actor_lr: float = 5e-4
     critic_lr: float = 1e-3
@@ -34,6 +36,7 @@ class PPOConfig:
     entropy: float = 1e-3
     hidden: tuple[int, ...] = (64, 64)
     scale_inputs: bool = True  # PPO learned clearly worse on raw features (docs/measurements.md)
+    cap_terminal: bool = True
 
     def __post_init__(self):
         for name in ("actor_lr", "critic_lr", "update_every", "epochs", "clip"):
@@ -136,7 +139,7 @@ class PPO:
         next_obs = env.observation(item.next_pos, item.next_vel)
         reward = outcome_reward(item.outcome, self.env_params)
         value = self.value(state, obs)
-        next_value = jnp.where(is_terminal(item.outcome), 0.0, self.value(state, next_obs))
+        next_value = jnp.where(is_terminal(item.outcome, cfg.cap_terminal), 0.0, self.value(state, next_obs))
         delta = (reward + cfg.gamma * next_value - value) * valid
         cont = (item.outcome == RUNNING).astype(jnp.float32) * valid  # no credit across episodes
         advantage = gae(delta, cont, cfg.gamma * cfg.gae_lambda)

@@ -60,7 +60,6 @@ def test_eidp_pseudo_start_share_follows_psi():
         limit="single",
         psi_min=0.3,
         psi_max=0.3,
-        eidp_share="psi",
     )
     _, out = _execute(run)
     region = np.concatenate([r.records["region"] for r in out])  # [blocks, S, L]
@@ -71,8 +70,11 @@ def test_eidp_pseudo_start_share_follows_psi():
     assert abs(shares.mean() - psis.mean()) < 0.03  # 1600 episodes: sd of the mean ~0.012
     assert np.abs(shares - psis).max() < 0.2
     assert (region[0] < run.n_orig).all()  # no pseudo start before the first selection
-    # the joint reading (the default) gives the many pseudo regions most of the starts
-    joint = _run(episodes=400, method="eidp", strategy="random", limit="single", psi_min=0.3, psi_max=0.3)
+    # the joint reading (the project's option) gives the many pseudo regions most of the starts
+    joint = _run(
+        episodes=400, method="eidp", strategy="random", limit="single", psi_min=0.3, psi_max=0.3,
+        eidp_share="joint",
+    )  # fmt: skip
     _, out = _execute(joint)
     region = np.concatenate([r.records["region"] for r in out])
     assert (region[1:] >= joint.n_orig).mean() > 0.6

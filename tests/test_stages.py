@@ -25,11 +25,11 @@ def test_formulas():
     w = np.array([1.2 * 0.5, 0.7 * 0.25, 0.2 * 0.25])
     np.testing.assert_allclose(p, w / w.sum(), rtol=1e-6)
     valid = jnp.array([True, False])
-    pp = eidp_probs(e, beta, jnp.array([0.2, 0.9]), valid, 0.3, 0.2, share="psi")
+    pp = eidp_probs(e, beta, jnp.array([0.2, 0.9]), valid, 0.3, 0.2)
     np.testing.assert_allclose(pp[:3], 0.7 * w / w.sum(), rtol=1e-6)
     np.testing.assert_allclose(pp[3:], [0.3, 0.0], rtol=1e-6)
     # joint: p over all regions as in EID (the pseudo region's beta is 1), then scaled by psi
-    joint = eidp_probs(e, beta, jnp.array([0.2, 0.9]), valid, 0.3, 0.2)
+    joint = eidp_probs(e, beta, jnp.array([0.2, 0.9]), valid, 0.3, 0.2, share="joint")
     both = np.array([*(0.7 * w), 0.3 * (1 - 0.2 + 0.2) * 1.0, 0.0])
     np.testing.assert_allclose(joint, both / both.sum(), rtol=1e-6)
     # no pseudo states yet: everything on the originals
@@ -214,3 +214,49 @@ def test_random_selection_matches_numpy_reference_in_distribution(space, limit, 
     assert ours_hits.sum() == ref_hits.sum() == budget * trials
     tv = 0.5 * np.abs(ours_hits / ours_hits.sum() - ref_hits / ref_hits.sum()).sum()
     assert tv < 0.06, tv  # sampling noise ~0.035 here; the other reading of C gives ~0.1
+
+
+@pytest.mark.parametrize("candidates", ["set", "multiset"])
+def test_crash_group_size_counts_distinct_states_when_c_is_a_set(candidates):
+    from types import SimpleNamespace
+
+    from dsmc.esr.pseudo import Candidates, CrashStrategy
+
+    # cell 0 holds one state that preceded 5 crashes; cell 1 three states with one crash each
+    cells = jnp.array([0, 1, 1, 1])
+    count = jnp.array([5, 1, 1, 1], jnp.int32)
+    ctx = SimpleNamespace(
+        cells=cells,
+        env=SimpleNamespace(track=SimpleNamespace(grid=np.zeros((1, 2)))),
+        config=StageConfig(method="eidp", strategy="crash", limit="single", candidates=candidates),
+    )
+    c = Candidates(count=count, qual=jnp.zeros(4), ring=jnp.zeros(5, jnp.int32), ep_t=jnp.int32(0), rnd=None)
+    scores = np.asarray(CrashStrategy(ctx).scores(c, jax.random.key(0)))
+    best = int(np.argmax(scores))
+    # a set: cell 1's group (3 distinct states) beats cell 0's (1); a multiset counts crashes
+    assert (cells[best] == 1) if candidates == "set" else (best == 0)
+
+
+@pytest.mark.parametrize("cap_terminal", [True, False])
+def test_value_drop_at_the_step_cap_follows_the_learners_rule(cap_terminal):
+    from types import SimpleNamespace
+
+    from dsmc.esr.pseudo import Candidates, ValueStrategy
+    from racetrack_jax import STEP_CAP, EnvParams
+
+    env = Racetrack(load_track("barto-small"))
+    learner = SimpleNamespace(
+        config=SimpleNamespace(cap_terminal=cap_terminal), value=lambda state, obs: jnp.float32(30.0)
+    )
+    ctx = SimpleNamespace(env=env, env_params=EnvParams())
+    pos = jnp.asarray(env.track.start_cells[0])
+    item = SimpleNamespace(next_pos=pos, next_vel=jnp.zeros(2, jnp.int32), outcome=jnp.int32(STEP_CAP))
+    c = Candidates(
+        count=jnp.zeros(3, jnp.int32), qual=jnp.full(3, -jnp.inf), ring=jnp.zeros(1, jnp.int32),
+        ep_t=jnp.int32(0), rnd=None,
+    )  # fmt: skip
+    out = ValueStrategy(ctx).observe(
+        c, learner, None, item, {"value": jnp.float32(50.0)}, jnp.int32(1), jnp.bool_(True), None, None
+    )
+    # terminal cap: V(s) - r = 50 - 0; bootstrapped cap: V(s) - V(s') = 50 - 30
+    assert float(out.qual[1]) == (50.0 if cap_terminal else 20.0)

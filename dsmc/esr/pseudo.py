@@ -177,7 +177,10 @@ class RandomStrategy(Strategy):
 
 class CrashStrategy(Strategy):
     """Algorithm 9: a crash adds the state n steps before it (s_0 if the episode is
-    shorter); groups are cells scored by their size (``crash_scores``)."""
+    shorter); groups are cells scored by their size (``crash_scores``). With ``candidates
+    = "set"`` (the default) C is a set, as for every strategy (Algorithm 7 line 1): a group's
+    size is the number of distinct states in it that preceded a crash, and its random
+    member is drawn uniformly among them; ``multiset`` counts every crash."""
 
     def observe(self, c, learner, lstate, item, info, state, fresh, active, u):
         n, original = self.ctx.config.crash_n, self.ctx.original
@@ -193,18 +196,25 @@ class CrashStrategy(Strategy):
 
     def scores(self, c, key):
         ctx = self.ctx
-        return crash_scores(c.count, ctx.cells, ctx.env.track.grid.size, key)
+        count = c.count if ctx.config.candidates == "multiset" else jnp.minimum(c.count, 1)
+        return crash_scores(count, ctx.cells, ctx.env.track.grid.size, key)
 
 
 class ValueStrategy(Strategy):
     """Algorithm 10: a state's qualification is its value drop V(s_t) - V(s_t+1), the best
-    copy kept per state."""
+    copy kept per state, V = max_a Q (DQN) or the critic (PPO). Where s_t+1 is terminal
+    (by the learner's own rule: ``cap_terminal`` decides the step cap) it has no value to
+    estimate, and V(s_t+1) is taken as the reward the step earned: the drop is then
+    V(s_t) - r, which is high for a crash (-20) and low for the goal (100), as the text
+    wants of it ("a significant drop ... indicates that the agent became unlikely to reach a
+    goal state"); a terminal value of 0 would rank a goal step among the largest drops."""
 
     def observe(self, c, learner, lstate, item, info, state, fresh, active, u):
         env, params = self.ctx.env, self.ctx.env_params
         next_obs = env.observation(item.next_pos, item.next_vel)
         reward = outcome_reward(item.outcome, params)
-        next_value = jnp.where(is_terminal(item.outcome), reward, learner.value(lstate, next_obs))
+        terminal = is_terminal(item.outcome, learner.config.cap_terminal)
+        next_value = jnp.where(terminal, reward, learner.value(lstate, next_obs))
         quality = info["value"] - next_value
         return c.replace(qual=c.qual.at[state].max(jnp.where(fresh, quality, NEG)))
 

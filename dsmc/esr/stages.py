@@ -34,19 +34,22 @@ class StageConfig:
     ``L``, ``eps`` and ``psi_min`` = None mean 100 / 500, 0.05 / 4 (G / R) and 0.2 / 0.4
     (DQN / PPO). ``evaluation``: ``smc`` or ``exact``.
 
-    Two readings of the thesis where its text allows both:
-    ``eidp_share``: ``joint`` (default) computes p(J) as in EID over all regions together
-    and then scales it by 1 - psi or psi, as section 5.2 writes ("we compute the sampling
-    probability p(J_i) of each region J_i ... as in the EID algorithm, and then scale each
-    p(J_i) with regard to psi"), renormalised; the many pseudo regions then get most of the
-    mass (about 0.98 of the starts on hansen-bigger, where B = 292 pseudo states stand
-    beside 6 start cells). ``psi`` normalises p(J) within the original and within the pseudo
-    regions, so that pseudo states get exactly the share psi (0.2 while E(J_O) = 0): a
-    reading the text does not state, and one that learned hansen-bigger far later
-    (docs/esr-hansen.md). ``candidates`` (random strategy):
-    ``set`` (default) holds each visited state once, as Algorithm 7 line 1 and section 5.2
-    say ("initialize set of candidates C", "add it to the set"), so a state's chance to be
-    picked does not grow with its visits; ``multiset`` keeps one entry per kept visit.
+    Readings of the thesis where its text allows more than one (the defaults are the
+    text's; the ``thesis-*`` presets run them):
+    ``eidp_share``: ``psi`` (default) normalises p(J) within the original and within the
+    pseudo regions, then scales them by 1 - psi and psi (section 5.2). The text's p'(J) is a
+    distribution as written only so, and the text's purpose for psi is that "the
+    utilization of the pseudo initial state regions [is] proportional to the average
+    evaluation value in the original initial state regions" (section 5.2, and section 8):
+    the pseudo states get exactly the share psi. ``joint`` (the project's option, measured
+    better on hansen-bigger: docs/esr-hansen.md) computes p(J) as in EID over all regions
+    together, each pseudo region with beta = 1 and each original with beta = 1 / n (a choice
+    the text does not make), then scales by 1 - psi and psi and renormalises; the many
+    pseudo regions then take most of the starts whatever psi is.
+    ``candidates``: ``set`` (default) holds each visited state once, as Algorithm 7 line 1
+    and section 5.2 say ("initialize set of candidates C", "add it to the set"): the
+    random strategy's chance to pick a state and the crash strategy's group sizes do not
+    grow with repeated visits; ``multiset`` keeps one entry per kept visit (per crash).
     """
 
     method: str = "none"
@@ -65,7 +68,7 @@ class StageConfig:
     eps: float | None = None
     kappa: float = 0.05
     evaluation: str = "smc"
-    eidp_share: str = "joint"
+    eidp_share: str = "psi"
     candidates: str = "set"
 
     def __post_init__(self):
@@ -154,7 +157,7 @@ def eid_probs(e: jax.Array, beta: jax.Array, eps_p: float, valid: jax.Array | No
     return weight / jnp.maximum(weight.sum(), 1e-30)
 
 
-def eidp_probs(e_orig, beta_orig, e_pseudo, valid_pseudo, psi, eps_p, share: str = "joint") -> jax.Array:
+def eidp_probs(e_orig, beta_orig, e_pseudo, valid_pseudo, psi, eps_p, share: str = "psi") -> jax.Array:
     """p'(J) = (1 - psi) p(J) on original, psi p(J) on pseudo regions (section 5.2); all
     mass on the originals while there are no pseudo states. ``share``: ``psi``: p within
     each group (the pseudo share is psi); ``joint``: p over all regions together, then
