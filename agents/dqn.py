@@ -13,9 +13,10 @@ from flax import struct
 from agents import replay as rb
 from agents import sampling
 from agents.diagnostics import LearnerMetrics, all_finite
+from agents.loop import Transition
 from agents.networks import MLP, input_scale
-from dsmc.policies import GreedyPolicy
 from racetrack_jax import N_ACTIONS, OBS_SIZE, EnvParams, Racetrack, is_terminal, outcome_reward
+from racetrack_jax.policy import GreedyPolicy
 
 REPLAY_MODES = ("uniform", "td", "region")
 MAX_CAPACITY = 10**8  # the thesis's |D| (Appendix A.1)
@@ -159,7 +160,7 @@ class DQN:
         random_action = sampling.integer(u[1], N_ACTIONS)
         return jnp.where(explore, random_action, jnp.argmax(q)).astype(jnp.int32), {"value": q.max()}
 
-    def _batch(self, item: rb.Transition):
+    def _batch(self, item: Transition):
         """The arrays of ``td_loss`` for transitions ``item``: obs, action, reward,
         next_obs, terminal (the environment's reward and terminal rules)."""
         obs = self.env.observation(item.pos, item.vel)
@@ -168,7 +169,7 @@ class DQN:
         terminal = is_terminal(item.outcome, self.config.cap_terminal)
         return obs, item.action.astype(jnp.int32), reward, next_obs, terminal
 
-    def new_priority(self, state: DQNState, items: rb.Transition, region_priority: jax.Array) -> jax.Array:
+    def new_priority(self, state: DQNState, items: Transition, region_priority: jax.Array) -> jax.Array:
         """Priorities of new transitions (leading axis k): region_priority (EPR, set by the
         caller), or the thesis's TD-based delta = (|Q_target(s, a) - (r + gamma max_a'
         Q(s', a'))| + eps_p)^alpha (DQNPR, Algorithm 3 line 7), or 1 (uniform). In delta
@@ -187,7 +188,7 @@ class DQN:
         )  # fmt: skip
         return (jnp.abs(td) + cfg.per_eps) ** cfg.per_alpha
 
-    def store(self, state: DQNState, items: rb.Transition, info, region_priority, active) -> DQNState:
+    def store(self, state: DQNState, items: Transition, info, region_priority, active) -> DQNState:
         """Write the K transitions of a chunk that are ``active`` (``info`` is for
         on-policy learners); the parameters are those that chose the actions."""
         priority = self.new_priority(state, items, region_priority)

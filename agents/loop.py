@@ -36,10 +36,8 @@ import numpy as np
 from flax import struct
 
 from agents import sampling
-from agents.replay import Transition
 from racetrack_jax import EnvParams, EnvState, Racetrack
 
-GAMMA = 0.99  # the discount of the recorded returns
 RECORD_DTYPES = {
     "discounted_return": jnp.float32,
     "length": jnp.int32,
@@ -60,13 +58,24 @@ class Learner(Protocol):
 
     def init(self, key: jax.Array) -> Any: ...
     def act(self, state: Any, obs: jax.Array, u: jax.Array) -> tuple[jax.Array, dict]: ...
-    def store(self, state, items: Transition, info: dict, priority, active) -> Any: ...
+    def store(self, state, items: Transition, info: dict, priority, active) -> Any: ...  # [K] leaves
     def update(self, state: Any, words: jax.Array, active: jax.Array) -> Any: ...
     def end_episode(self, state: Any, finished: jax.Array) -> Any: ...
-    def policy(self, state: Any) -> Any: ...  # the greedy policy (``dsmc.policies``)
+    def policy(self, state: Any) -> Any: ...  # the greedy policy (``racetrack_jax.policy``)
     def value(self, state: Any, obs: jax.Array) -> jax.Array: ...  # V(s)
     def reset_metrics(self, state: Any) -> Any: ...
     def diagnostics(self, state: Any) -> dict: ...  # loss, q_abs_max, params_finite
+
+
+@struct.dataclass
+class ObservedStep:
+    """What an observer sees of one step of one seed."""
+
+    item: Transition
+    info: dict  # the learner's ``act`` output: "value" V(s), and its own keys
+    learner_state: Any  # the learner's state before the step
+    active: jax.Array  # bool: the seed moved on this step (else the step is a no-op)
+    u: jax.Array  # float32[observer.uniforms]: the observer's own uniforms in [0, 1)
 
 
 class Observer(Protocol):
@@ -75,7 +84,54 @@ class Observer(Protocol):
 
     uniforms: int
 
-    def observe(self, state, learner, learner_state, item: Transition, info: dict, active, u): ...
+    def observe(self, state: Any, step: ObservedStep) -> Any: ...
+
+
+@struct.dataclass
+class StepDraws:
+    """One step's uniforms in [0, 1), in the order they are drawn (``layout``): the
+    learner's action draws, the noise event, the start region of a restart, then the
+    observer's."""
+
+    act: jax.Array  # float32[learner.act_uniforms]
+    noise: jax.Array  # float32
+    restart: jax.Array  # float32
+    observer: jax.Array  # float32[observer.uniforms]
+
+    @staticmethod
+    def size(learner: Learner, observer: Observer | None) -> int:
+        return learner.act_uniforms + 2 + (0 if observer is None else observer.uniforms)
+
+    @staticmethod
+    def layout(u: jax.Array, learner: Learner) -> StepDraws:
+        n = learner.act_uniforms
+        return StepDraws(act=u[:n], noise=u[n], restart=u[n + 1], observer=u[n + 2 :])
+
+
+@struct.dataclass
+class StepOutput:
+    """What one step of one seed hands to the chunk's single write (``chunk_end``)."""
+
+    item: Transition
+    info: dict  # the learner's ``act`` output
+    priority: jax.Array  # float32: the start region's replay priority (EPR)
+    moved: jax.Array  # bool: the seed moved on this step
+    record: dict  # the finished episode's RECORDS and "at", its index (total: none)
+
+
+@struct.dataclass
+class Transition:
+    """One environment step as the loop sees it (leading axes: steps, seeds): what the
+    learner stores and the observer sees."""
+
+    pos: jax.Array  # int[2]
+    vel: jax.Array
+    action: jax.Array  # int32: the action the learner chose
+    noisy: jax.Array  # bool: the noise replaced it by the no-op
+    next_pos: jax.Array
+    next_vel: jax.Array
+    outcome: jax.Array  # env outcome after the step (racetrack_jax.RUNNING, ...)
+    region: jax.Array | None  # start region of the episode (caller's label); None when sampled
 
 
 @struct.dataclass
@@ -193,17 +249,17 @@ def init_state(spec: Spec, key: jax.Array, seeds, starts: Starts, observer_init=
     return jax.vmap(one)(init_keys, run_keys)
 
 
-def seed_step(spec: Spec, s: LoopState, target: jax.Array, u: jax.Array):
-    """One environment step of one seed. It moves unless it is at its target or at a
-    boundary still to handle; what it stores or records is returned and written once per
-    chunk (``chunk_end``)."""
+def seed_step(spec: Spec, s: LoopState, target: jax.Array, u: jax.Array) -> tuple[LoopState, StepOutput]:
+    """One environment step of one seed, with its uniforms ``u`` (``StepDraws``). It moves
+    unless it is at its target or at a boundary still to handle; what it stores or records
+    is returned and written once per chunk (``chunk_end``)."""
     env, params, learner = spec.env, spec.params, spec.learner
-    n_act = learner.act_uniforms
+    draws = StepDraws.layout(u, learner)
     ep = s.episode
     moves = (s.episodes < target) & ~s.due
     obs = env.get_obs(ep.env_state)
-    action, info = learner.act(s.learner, obs, u[:n_act])
-    noisy = env.noise_event(u[n_act], params)
+    action, info = learner.act(s.learner, obs, draws.act)
+    noisy = env.noise_event(draws.noise, params)
     _, next_state, reward, done, _ = env.step_with_noise(ep.env_state, action, noisy, params)
     item = Transition(
         pos=ep.env_state.pos,
@@ -217,7 +273,8 @@ def seed_step(spec: Spec, s: LoopState, target: jax.Array, u: jax.Array):
     )
     observer = s.observer
     if spec.observer is not None:
-        observer = spec.observer.observe(observer, learner, s.learner, item, info, moves, u[n_act + 2 :])
+        step = ObservedStep(item=item, info=info, learner_state=s.learner, active=moves, u=draws.observer)
+        observer = spec.observer.observe(observer, step)
     ret = ep.ret + ep.discount * reward
     finished = moves & done
     record = {
@@ -231,13 +288,13 @@ def seed_step(spec: Spec, s: LoopState, target: jax.Array, u: jax.Array):
     at_boundary = jnp.bool_(False) if spec.block is None else finished & (episodes % spec.block == 0)
     stops = at_boundary | (episodes >= target)
     restart = finished & ~stops
-    fresh = fresh_episode(env, s.starts, u[n_act + 1])
+    fresh = fresh_episode(env, s.starts, draws.restart)
     moved = jax.tree.map(lambda a, b: jnp.where(moves, a, b), next_state, ep.env_state)
     episode = Episode(
         env_state=jax.tree.map(lambda a, b: jnp.where(restart, a, b), fresh.env_state, moved),
         region=jnp.where(restart, fresh.region, ep.region),
         ret=jnp.where(restart, 0.0, ret),
-        discount=jnp.where(restart, 1.0, ep.discount * GAMMA),
+        discount=jnp.where(restart, 1.0, ep.discount * params.discount),
         waiting=ep.waiting | (finished & stops),
     )
     s = s.replace(
@@ -248,20 +305,24 @@ def seed_step(spec: Spec, s: LoopState, target: jax.Array, u: jax.Array):
         steps=s.steps + moves,
         due=s.due | at_boundary,
     )
-    return s, ((item, info, s.starts.priority[item.region], moves), record)
+    out = StepOutput(
+        item=item, info=info, priority=s.starts.priority[item.region], moved=moves, record=record
+    )
+    return s, out
 
 
-def chunk_end(spec: Spec, s: LoopState, stored, record, words: jax.Array) -> LoopState:
-    """The chunk's K transitions into the learner and its finished episodes into the
-    records (one scatter each instead of one per step), then the gradient update of a seed
-    that moved on the chunk's last step."""
+def chunk_end(spec: Spec, s: LoopState, out: StepOutput, words: jax.Array) -> LoopState:
+    """The chunk's K steps (``out``, [K] leaves) into the learner and its finished
+    episodes into the records (one scatter each instead of one per step), then the
+    gradient update of a seed that moved on the chunk's last step."""
     with jax.named_scope("store"):
-        lstate = spec.learner.store(s.learner, *stored)
+        learner_state = spec.learner.store(s.learner, out.item, out.info, out.priority, out.moved)
+        record = dict(out.record)
         at = record.pop("at")
         records = {k: s.records[k].at[at].set(v, mode="drop") for k, v in record.items()}
     with jax.named_scope("update"):
-        lstate = spec.learner.update(lstate, words, stored[-1][-1])
-    return s.replace(learner=lstate, records=records)
+        learner_state = spec.learner.update(learner_state, words, out.moved[-1])
+    return s.replace(learner=learner_state, records=records)
 
 
 def _row(tree, i):
@@ -314,8 +375,8 @@ def advance(spec: Spec, on_boundary: Callable | None, s: LoopState, target: jax.
     """Step every seed until one reaches ``target`` (int32[S] episodes), handling the
     boundaries on the way. Returns the state and the number of chunks computed (the
     computed seed-steps are chunks x K x S; ``steps`` counts the useful ones)."""
-    learner, observer = spec.learner, spec.observer
-    K, n_u = learner.update_every, learner.act_uniforms + 2 + (0 if observer is None else observer.uniforms)
+    learner = spec.learner
+    K, n_u = learner.update_every, StepDraws.size(learner, spec.observer)
 
     def draw(key):
         """A seed's next key, the chunk's uniforms [K, n_u] and the update's words."""
@@ -332,10 +393,10 @@ def advance(spec: Spec, on_boundary: Callable | None, s: LoopState, target: jax.
         step = jax.named_scope("env_step")(
             lambda s, u: jax.vmap(functools.partial(seed_step, spec))(s, target, u)
         )
-        s, (stored, record) = jax.lax.scan(step, s, u.swapaxes(0, 1), unroll=True)
-        # unrolled: measured ~10% faster per gradient step on CPU; outputs [K, S, ...]
-        stored, record = jax.tree.map(lambda x: x.swapaxes(0, 1), (stored, record))
-        s = jax.vmap(functools.partial(chunk_end, spec))(s, stored, record, update_words)
+        # unrolled: faster per gradient step on CPU (docs/measurements.md); outputs [K, S, ...]
+        s, out = jax.lax.scan(step, s, u.swapaxes(0, 1), unroll=True)
+        out = jax.tree.map(lambda x: x.swapaxes(0, 1), out)
+        s = jax.vmap(functools.partial(chunk_end, spec))(s, out, update_words)
         if on_boundary is not None:
             s = jax.lax.cond(s.due.any(), lambda s: handle_boundaries(spec, on_boundary, s), lambda s: s, s)
         return s, chunks + 1

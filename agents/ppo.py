@@ -13,10 +13,10 @@ from flax import struct
 
 from agents import sampling
 from agents.diagnostics import LearnerMetrics, all_finite
+from agents.loop import Transition
 from agents.networks import MLP, input_scale
-from agents.replay import Transition
-from dsmc.policies import GreedyPolicy
 from racetrack_jax import N_ACTIONS, OBS_SIZE, RUNNING, EnvParams, Racetrack, is_terminal, outcome_reward
+from racetrack_jax.policy import GreedyPolicy
 
 
 @dataclasses.dataclass(frozen=True)

@@ -32,23 +32,10 @@ import numpy as np
 from flax import struct
 
 from agents import sampling
+from agents.loop import Transition
 from racetrack_jax import Racetrack
 
 NOISE_BIT = 8  # stored outcome code: outcome | NOISE_BIT when the noise replaced the action
-
-
-@struct.dataclass
-class Transition:
-    """One environment step as the loop sees it (leading axes: steps, seeds)."""
-
-    pos: jax.Array  # int[2]
-    vel: jax.Array
-    action: jax.Array  # int32: the action the learner chose
-    noisy: jax.Array  # bool: the noise replaced it by the no-op
-    next_pos: jax.Array
-    next_vel: jax.Array
-    outcome: jax.Array  # env outcome after the step (racetrack_jax.RUNNING, ...)
-    region: jax.Array | None  # start region of the episode (caller's label); None when sampled
 
 
 # the columns of a stored row: what a transition needs to be rebuilt

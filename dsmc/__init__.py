@@ -14,15 +14,8 @@ from dsmc.exact import (
     state_space,
     state_space_bytes,
 )
-from dsmc.policies import (
-    FunctionPolicy,
-    GreedyPolicy,
-    TablePolicy,
-    TimedTablePolicy,
-    greedy_q_policy,
-    ppo_actor_policy,
-)
 from dsmc.smc import EvalResult, evaluate, free_states, given_states, rollout_sums, start_states
+from racetrack_jax.policy import FunctionPolicy, GreedyPolicy, TablePolicy, TimedTablePolicy
 
 __all__ = [
     "EvalResult",
@@ -37,11 +30,9 @@ __all__ = [
     "exact",
     "free_states",
     "given_states",
-    "greedy_q_policy",
     "hoeffding_half_width",
     "optimal",
     "policy_values",
-    "ppo_actor_policy",
     "rollout_sums",
     "sample_size",
     "start_states",

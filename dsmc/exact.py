@@ -17,8 +17,6 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from dsmc.policies import TablePolicy, TimedTablePolicy, as_policy, is_timed
-from dsmc.smc import GAMMA
 from racetrack_jax import (
     ACCELERATIONS,
     CRASHED,
@@ -30,6 +28,7 @@ from racetrack_jax import (
     Racetrack,
     dense_state_index,
 )
+from racetrack_jax.policy import TablePolicy, TimedTablePolicy, as_policy, is_timed
 
 _UNCOVERED = -2  # a running successor outside the velocity range of the dense index
 
@@ -209,8 +208,9 @@ def _move_values(outcome, succ, grp, ret, ret_sq, last, params):
     goal, crash = params.goal_reward, params.crash_reward
     g = jnp.where(running & ~last, grp[nxt], (outcome == GOAL_REACHED).astype(jnp.float32))
     cont = jnp.where(last, 0.0, 1.0)
-    r_run = step + GAMMA * cont * ret[nxt]
-    r2_run = step**2 + 2 * step * GAMMA * cont * ret[nxt] + GAMMA**2 * cont * ret_sq[nxt]
+    gamma = params.discount
+    r_run = step + gamma * cont * ret[nxt]
+    r2_run = step**2 + 2 * step * gamma * cont * ret[nxt] + gamma**2 * cont * ret_sq[nxt]
     r = jnp.where(
         running, r_run, jnp.where(outcome == GOAL_REACHED, goal, jnp.where(outcome == CRASHED, crash, 0.0))
     )

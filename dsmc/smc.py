@@ -12,10 +12,9 @@ import numpy as np
 from flax import struct
 
 from dsmc.bounds import hoeffding_half_width, sample_size
-from dsmc.policies import act, as_policy, is_timed
 from racetrack_jax import CRASHED, GOAL_REACHED, NOOP_ACTION, RUNNING, STEP_CAP, EnvParams, Racetrack, prng
+from racetrack_jax.policy import act, as_policy, is_timed
 
-GAMMA = 0.99
 METRICS = ("grp", "return")
 DEFAULT_CHUNK = 1 << 13
 SUMS = ("goal", "crash", "cap", "ret", "ret_sq", "length")
@@ -137,7 +136,7 @@ def rollout_sums(env, params, policy, pos, vel, key, runs: int, chunk: int = DEF
         return {
             "state": jax.tree.map(pick, new_state, state),
             "ret": pick(new_ret, ret),
-            "discount": pick(new_discount, carry["discount"] * GAMMA),
+            "discount": pick(new_discount, carry["discount"] * params.discount),
             "episode": episode,
             "next": carry["next"] + finished.sum(),
             "t": carry["t"] + 1,
@@ -194,7 +193,7 @@ def evaluate(
     """Statistical evaluation of a deterministic ``policy`` from each (pos[i], vel[i]).
 
     ``runs`` defaults to ``sample_size(eps, kappa)`` for the metric (GRP: range 1;
-    return: range goal - crash reward). Discounted return uses gamma = 0.99, the reward
+    return: range goal - crash reward). Discounted return uses gamma = ``params.discount`` (0.99), the reward
     of step t weighted by gamma^t, as racetrackgym's evaluator does. The same key gives
     the same result; different keys give independent runs.
     """

@@ -1,18 +1,27 @@
 """The thesis's protocol after training: evaluate every stored snapshot of every seed with
 the primary metric (initial GRP for G, initial return for R), keep the best, and describe
 it: global GRP / return over every free cell, the fraction of the optimal initial GRP,
-and the heatmaps (considered states, pseudo initial states)."""
+and the heatmaps (considered states, pseudo initial states).
+
+In four steps over a finished run's folder: ``read_curves`` (the learning curves and
+pseudo-state counts of its call files), ``score_snapshots``, ``describe_best`` and
+``results_row``; ``final_evaluation`` runs them and writes curves.npz and best.npz.
+"""
 
 from __future__ import annotations
 
-from pathlib import Path
+import dataclasses
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 import dsmc
-from experiments import results
+
+CURVE_NAMES = (
+    "episode", "mean_return", "e_orig", "psi", "pseudo_share", "frontier_episode", "frontier_pseudo",
+    "frontier_considered", "call_episode", "loss", "q_abs_max",
+)  # fmt: skip
 
 
 def _values(env, params, policy, pos, vel, engine, key):
@@ -24,143 +33,102 @@ def _values(env, params, policy, pos, vel, engine, key):
     return np.asarray(result.grp), np.asarray(result.mean_return), np.asarray(result.return_var)
 
 
-def seed_policy(learner, learner_states, seed: int):
-    """The greedy policy of one seed of vmapped learner states."""
-    return learner.policy(jax.tree.map(lambda x: x[seed], learner_states))
+@dataclasses.dataclass
+class Score:
+    """The primary metrics of one snapshot of one seed from the original start states."""
+
+    call: int
+    seed: int
+    episode: int
+    grp: float
+    ret: float
+    var: float
+    policy: object
 
 
-def start_grp_curves(config, key):
-    """Train ``config`` (a ``dsmc.esr.RunConfig``) and evaluate each seed's greedy policy
-    exactly from the start cells (same noise and step cap) at every snapshot. Returns
-    curves float[S, snapshots], every seed's final state and the per-episode records
-    [S, episodes]; the thesis keeps each seed's best: ``curves.max(1)``."""
-    from dsmc.esr.run import Run, episode_records
-
-    run = Run(config)
-    state = run.init(key)
-    eval_params = run.env_params.replace(random_start=False)
-    pos, vel = dsmc.start_states(run.env)
-    template = seed_policy(run.learner, state.loop.learner, 0)
-    treedef = jax.tree.structure(template.params)
-    curves, records = [], []
-    plan = run.plan()
-
-    def on_call(index, result, state):
-        records.append(result.records)
-        if not plan[index]["snapshot"]:
-            return
-        grp = []
-        for s in range(config.seeds):
-            policy = template.replace(params=jax.tree.unflatten(treedef, [p[s] for p in result.params]))
-            grp.append(float(dsmc.exact(run.env, eval_params, policy).grp_at(pos, vel).mean()))
-        curves.append(grp)
-
-    run.run(state, on_call)
-    return np.array(curves).T, run.final(state), episode_records(records)
-
-
-def final_evaluation(
-    run, job, folder: Path, plan: list[dict], carry, engine: str = "exact", diverged_seeds=(),
-    with_optimal: bool = True, progress=None,
-) -> dict:  # fmt: skip
-    """The best snapshot (primary metric; ties broken by initial GRP, then by global GRP)
-    of the seeds that did not diverge, described; ``row`` is its results-table row."""
-    env, params, cfg = run.env, run.env_params, job.config
-    healthy = [s for s in range(cfg.seeds) if s not in set(diverged_seeds)]
-    if not healthy:
-        raise ValueError(f"every seed of {job.slug} diverged: no snapshot to evaluate")
-    template = run.learner.policy(jax.tree.map(lambda x: x[0], carry.learner))
-    treedef = jax.tree.structure(template.params)
-    orig = jnp.asarray(run.original_pos)
-    orig_vel = jnp.zeros_like(orig)
-    names = ("episode", "mean_return", "e_orig", "psi", "pseudo_share", "frontier_episode", "frontier_pseudo")
-    names += ("frontier_considered", "call_episode", "loss", "q_abs_max")
-    scores, curves = [], {name: [] for name in names}
+def read_curves(run, folder) -> tuple[dict, np.ndarray, tuple[int, int]]:
+    """The learning curves of every call file (``CURVE_NAMES``), the pseudo initial states
+    per seed and cell summed over the U-stages [S, H*W], and the (useful, computed)
+    seed-steps of the whole run."""
+    env, cfg = run.env, run.config
+    curves = {name: [] for name in CURVE_NAMES}
     pseudo_count = np.zeros((cfg.seeds, env.track.grid.size))
-    key = jax.random.key(1)
-    work = [0, 0]  # useful and computed seed-steps of the whole run
-    snapshots = [i for i, step in enumerate(plan) if step["snapshot"]]
-    for i, step in enumerate(plan):
-        with np.load(folder / f"call-{i:04d}.npz") as data:
-            arrays = {k: data[k] for k in data.files}
-        blocks = arrays["rec_discounted_return"]  # [blocks, S, L]
+    useful = computed = 0
+    for i, call in enumerate(run.plan()):
+        result = folder.read_call(i)
+        rec, sel = result.records, result.selections
+        blocks = rec["discounted_return"]  # [blocks, S, L]
         for b in range(blocks.shape[0]):
-            curves["episode"].append(step["start"] + (b + 1) * run.block)
+            curves["episode"].append(call.start + (b + 1) * run.block)
             curves["mean_return"].append(blocks[b].mean(-1))
-            curves["pseudo_share"].append((arrays["rec_region"][b] >= run.n_orig).mean(-1))
-            if "rec_e_orig" in arrays:  # NaN before W (no stage)
-                curves["e_orig"].append(arrays["rec_e_orig"][b].mean(-1))
-                curves["psi"].append(arrays["rec_psi"][b])
-        for j, episode in enumerate(arrays.get("stage_episode", ())):  # the call's U-stages
-            for seed, states in enumerate(arrays["stage_pseudo"][j]):
+            curves["pseudo_share"].append((rec["region"][b] >= run.n_orig).mean(-1))
+            if "e_orig" in rec:  # NaN before W (no stage)
+                curves["e_orig"].append(rec["e_orig"][b].mean(-1))
+                curves["psi"].append(rec["psi"][b])
+        for j, episode in enumerate(sel.get("episode", ())):  # the call's U-stages
+            for seed, states in enumerate(sel["pseudo"][j]):
                 states = states[states >= 0]
                 np.add.at(pseudo_count[seed], env.track.cell_index(run.space.pos[states]), 1)
             curves["frontier_episode"].append(int(episode))
-            curves["frontier_pseudo"].append(arrays["stage_frontier_pseudo"][j])  # [S, 3]
-            curves["frontier_considered"].append(arrays["stage_frontier_considered"][j])
-        curves["call_episode"].append(step["end"])
-        curves["loss"].append(arrays["rec_loss"])
-        curves["q_abs_max"].append(arrays["rec_q_abs_max"])
-        work[0] += int(arrays["useful_steps"])
-        work[1] += int(arrays["computed_steps"])
-        if not step["snapshot"]:
-            continue
-        n = snapshots.index(i)
+            curves["frontier_pseudo"].append(sel["frontier_pseudo"][j])  # [S, 3]
+            curves["frontier_considered"].append(sel["frontier_considered"][j])
+        curves["call_episode"].append(call.end)
+        curves["loss"].append(rec["loss"])
+        curves["q_abs_max"].append(rec["q_abs_max"])
+        useful += result.useful_steps
+        computed += result.computed_steps
+    return curves, pseudo_count, (useful, computed)
+
+
+def score_snapshots(
+    run, folder, template, healthy, engine, key, progress=None
+) -> tuple[list[Score], jax.Array]:
+    """Every snapshot of every healthy seed, evaluated from the original start states;
+    and the key after the statistical evaluations' draws."""
+    env, params = run.env, run.env_params
+    treedef = jax.tree.structure(template.params)
+    orig = jnp.asarray(run.original_pos)
+    plan = run.plan()
+    snapshots = [i for i, call in enumerate(plan) if call.snapshot]
+    scores = []
+    for n, i in enumerate(snapshots):
         if progress is not None and n and n % max(1, len(snapshots) // 10) == 0:
             progress(f"final evaluation: snapshot {n + 1} of {len(snapshots)}")
-        leaves = [arrays[f"param{j:03d}"] for j in range(treedef.num_leaves)]
+        leaves = folder.read_call(i).params
         for s in healthy:
             policy = template.replace(params=jax.tree.unflatten(treedef, [x[s] for x in leaves]))
             key, sub = jax.random.split(key)
-            grp, ret, var = _values(env, params, policy, orig, orig_vel, engine, sub)
-            scores.append(
-                {
-                    "call": i,
-                    "seed": s,
-                    "episode": step["end"],
-                    "grp": grp.mean(),
-                    "ret": ret.mean(),
-                    "var": var.mean(),
-                    "policy": policy,
-                }
-            )
-    metric = "grp" if cfg.stage.prop == "grp" else "ret"
-    top = max((r[metric], r["grp"]) for r in scores)
-    tied = [r for r in scores if (r[metric], r["grp"]) == top]
-    if engine == "smc":  # a statistical global evaluation per tied snapshot: the latest 10
-        tied = sorted(tied, key=lambda r: r["episode"])[-10:]
+            grp, ret, var = _values(env, params, policy, orig, jnp.zeros_like(orig), engine, sub)
+            scores.append(Score(i, s, plan[i].end, grp.mean(), ret.mean(), var.mean(), policy))
+    return scores, key
+
+
+def best_snapshot(scores: list[Score], prop: str, engine: str) -> list[Score]:
+    """The snapshots tied at the best primary metric (then initial GRP); with smc the
+    latest 10 of them (each gets a statistical global evaluation)."""
+    metric = (lambda r: r.grp) if prop == "grp" else (lambda r: r.ret)
+    top = max((metric(r), r.grp) for r in scores)
+    tied = [r for r in scores if (metric(r), r.grp) == top]
+    return sorted(tied, key=lambda r: r.episode)[-10:] if engine == "smc" else tied
+
+
+def describe_best(run, tied: list[Score], engine: str, key) -> tuple[Score, np.ndarray, np.ndarray]:
+    """The tied snapshot with the best global GRP (a tie at 0, say), and its GRP and
+    return per free cell."""
+    env, params = run.env, run.env_params
     free = jnp.asarray(env.track.free_cells)
-    global_of = lambda r: _values(env, params, r["policy"], free, jnp.zeros_like(free), engine, key)
-    described = [(global_of(r), r) for r in tied]  # a tie (all at 0, say): the best global GRP
+    global_of = lambda r: _values(env, params, r.policy, free, jnp.zeros_like(free), engine, key)
+    described = [(global_of(r), r) for r in tied]
     (g_grp, g_ret, _), best = max(described, key=lambda x: float(np.mean(x[0][0])))
-    optimal_initial = float("nan")
-    if with_optimal:
-        optimal_initial = float(np.asarray(dsmc.optimal(env, params).grp_at(orig, orig_vel)).mean())
-    height, width = env.track.shape
-    global_grp = np.full(height * width, np.nan)
-    global_ret = np.full(height * width, np.nan)
-    flat = np.asarray(env.track.cell_index(free))
-    global_grp[flat], global_ret[flat] = g_grp, g_ret
-    considered = np.asarray(carry.learner.considered)[best["seed"]]
-    results.atomic_savez(
-        folder / "best.npz",
-        global_grp=global_grp.reshape(height, width),
-        global_return=global_ret.reshape(height, width),
-        considered=considered.reshape(height, width).astype(float),
-        pseudo_count=pseudo_count[best["seed"]].reshape(height, width),
-    )
-    # the initial-GRP learning curve: the exact GRP from the original start states of every
-    # snapshot, per seed (NaN for a diverged seed)
-    episodes = sorted({r["episode"] for r in scores})
-    snapshot_grp = np.full((len(episodes), cfg.seeds), np.nan)
-    for r in scores:
-        snapshot_grp[episodes.index(r["episode"]), r["seed"]] = r["grp"]
-    curves["snapshot_episode"], curves["snapshot_initial_grp"] = episodes, snapshot_grp
-    results.atomic_savez(folder / "curves.npz", **{k: np.asarray(v) for k, v in curves.items() if len(v)})
+    return best, g_grp, g_ret
+
+
+def results_row(agent, map_name, cfg, best: Score, g_grp, g_ret, optimal_initial, engine, n_tied, diverged_seeds, useful_fraction) -> dict:  # fmt: skip
+    """The results table's row of a run."""
     stage = cfg.stage
-    row = {
-        "agent": job.agent,
-        "map": job.map,
+    return {
+        "agent": agent,
+        "map": map_name,
         "noise": cfg.noise,
         "learner": cfg.learner,
         "method": stage.method,
@@ -169,27 +137,72 @@ def final_evaluation(
         "limit": stage.limit or "",
         "seeds": cfg.seeds,
         "episodes": cfg.episodes,
-        "best_seed": best["seed"],
-        "best_episode": best["episode"],
-        "initial_grp": float(best["grp"]),
-        "initial_return": float(best["ret"]),
-        "initial_var": float(best["var"]),
+        "best_seed": best.seed,
+        "best_episode": best.episode,
+        "initial_grp": float(best.grp),
+        "initial_return": float(best.ret),
+        "initial_var": float(best.var),
         "global_grp": float(np.mean(g_grp)),
         "global_return": float(np.mean(g_ret)),
         "optimal_initial_grp": optimal_initial,
-        "initial_grp_of_optimal": float(best["grp"]) / optimal_initial
-        if optimal_initial > 0
-        else float("nan"),
+        "initial_grp_of_optimal": float(best.grp) / optimal_initial if optimal_initial > 0 else float("nan"),
         "final_eval": engine,
-        "tied_snapshots": len(tied),
+        "tied_snapshots": n_tied,
         "diverged_seeds": " ".join(str(s) for s in diverged_seeds),
         "collision": cfg.collision,
         "per_refresh": bool(cfg.dqn.per_refresh) if cfg.learner == "dqnpr" else "",
-        "useful_fraction": work[0] / max(work[1], 1),
+        "useful_fraction": useful_fraction,
     }
+
+
+def final_evaluation(
+    run, agent: str, map_name: str, folder, all_seeds, engine: str = "exact", diverged_seeds=(),
+    with_optimal: bool = True, progress=None,
+) -> dict:  # fmt: skip
+    """The best snapshot (primary metric; ties broken by initial GRP, then by global GRP)
+    of the seeds that did not diverge, described; ``row`` is its results-table row.
+    Writes the run folder's curves and best-agent heatmaps."""
+    env, params, cfg = run.env, run.env_params, run.config
+    healthy = [s for s in range(cfg.seeds) if s not in set(diverged_seeds)]
+    if not healthy:
+        raise ValueError(f"every seed of {folder.slug} diverged: no snapshot to evaluate")
+    template = run.learner.policy(jax.tree.map(lambda x: x[0], all_seeds.learner))
+    curves, pseudo_count, (useful, computed) = read_curves(run, folder)
+    scores, key = score_snapshots(run, folder, template, healthy, engine, jax.random.key(1), progress)
+    tied = best_snapshot(scores, cfg.stage.prop, engine)
+    best, g_grp, g_ret = describe_best(run, tied, engine, key)
+    orig = jnp.asarray(run.original_pos)
+    optimal_initial = float("nan")
+    if with_optimal:
+        optimal_initial = float(
+            np.asarray(dsmc.optimal(env, params).grp_at(orig, jnp.zeros_like(orig))).mean()
+        )
+    height, width = env.track.shape
+    global_grp, global_ret = np.full(height * width, np.nan), np.full(height * width, np.nan)
+    flat = np.asarray(env.track.cell_index(jnp.asarray(env.track.free_cells)))
+    global_grp[flat], global_ret[flat] = g_grp, g_ret
+    considered = np.asarray(all_seeds.learner.considered)[best.seed]
+    folder.write_best(
+        global_grp=global_grp.reshape(height, width),
+        global_return=global_ret.reshape(height, width),
+        considered=considered.reshape(height, width).astype(float),
+        pseudo_count=pseudo_count[best.seed].reshape(height, width),
+    )
+    # the initial-GRP learning curve: the exact GRP from the original start states of every
+    # snapshot, per seed (NaN for a diverged seed)
+    episodes = sorted({r.episode for r in scores})
+    snapshot_grp = np.full((len(episodes), cfg.seeds), np.nan)
+    for r in scores:
+        snapshot_grp[episodes.index(r.episode), r.seed] = r.grp
+    curves["snapshot_episode"], curves["snapshot_initial_grp"] = episodes, snapshot_grp
+    folder.write_curves(curves)
+    row = results_row(
+        agent, map_name, cfg, best, g_grp, g_ret, optimal_initial, engine, len(tied), diverged_seeds,
+        useful / max(computed, 1),
+    )  # fmt: skip
     per_seed = {}
     for r in scores:
-        per_seed.setdefault(r["seed"], []).append(float(r[metric]))
+        per_seed.setdefault(r.seed, []).append(float(r.grp if cfg.stage.prop == "grp" else r.ret))
     return {
         "row": row,
         "best_by_seed": {str(s): max(v) for s, v in per_seed.items()},

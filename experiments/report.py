@@ -20,7 +20,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from experiments import results  # noqa: E402
+from experiments.sweep.folder import RunFolder, atomic_write_bytes, read_table, run_slug  # noqa: E402
 from racetrack_jax import load_track  # noqa: E402
 from racetrack_jax.render import draw_heatmap  # noqa: E402
 
@@ -34,16 +34,37 @@ def _save(fig, folder: Path, name: str) -> str:
     return f"figures/{name}.png"
 
 
-def _bars(rows, maps, column, title, folder, name):
-    fig, axes = plt.subplots(1, len(maps), figsize=(5 * len(maps), 3.6), squeeze=False)
+def _run_folder(out: Path, row: dict) -> RunFolder:
+    return RunFolder(out, run_slug(row["agent"], row["map"], float(row["noise"])))
+
+
+def _seed_bests(out: Path, row: dict, column: str) -> list[float]:
+    """Each seed's best snapshot by the run's primary metric, where ``column`` is it (the
+    summary's ``best_by_seed``); [] otherwise."""
+    primary = "initial_grp" if row.get("prop", "grp") == "grp" else "initial_return"
+    summary = _run_folder(out, row).summary() if column == primary else None
+    return [float(v) for v in (summary or {}).get("best_by_seed", {}).values()]
+
+
+def _bars(out, rows, maps, column, title, folder, name):
+    """One bar per agent type (its best snapshot, the value printed on it), each seed's
+    best as a dot on it: the seeds are visible, not one bar alone."""
+    fig, axes = plt.subplots(1, len(maps), figsize=(5.5 * len(maps), 0.9 + 0.32 * max(
+        sum(r["map"] == m for r in rows) for m in maps)), squeeze=False)  # fmt: skip
     for ax, map_name in zip(axes[0], maps, strict=True):
         sub = [r for r in rows if r["map"] == map_name]
-        labels = [r["agent"] for r in sub]
         values = [float(r[column]) for r in sub]
         colours = ["#7f8c8d" if r["method"] == "none" else "#2980b9" for r in sub]
-        ax.barh(labels, values, color=colours)
+        y = np.arange(len(sub))
+        ax.barh(y, values, color=colours, alpha=0.8)
+        for i, (row, value) in enumerate(zip(sub, values, strict=True)):
+            seeds = _seed_bests(out, row, column)
+            ax.plot(seeds, [i] * len(seeds), "o", color="black", markersize=3.5, zorder=3)
+            ax.annotate(f"{value:.3f}", (value, i), xytext=(3, 0), textcoords="offset points",
+                        va="center", fontsize="x-small")  # fmt: skip
+        ax.set_yticks(y, [r["agent"] for r in sub], fontsize="small")
         ax.set_title(map_name)
-        ax.set_xlabel(column.replace("_", " "))
+        ax.set_xlabel(column.replace("_", " ") + " (bar: best seed; dots: each seed's best)")
         ax.invert_yaxis()
     fig.suptitle(title)
     return _save(fig, folder, name)
@@ -73,14 +94,13 @@ def best_limit_rows(rows: list[dict]) -> list[dict]:
 
 
 def _curves(out: Path, rows, map_name, folder):
-    fig, axes = plt.subplots(1, 6, figsize=(30, 3.4))
+    fig, grid = plt.subplots(3, 2, figsize=(13, 12))
+    axes = grid.ravel()  # a grid readable at page width
     for row in rows:
         if row["map"] != map_name:
             continue
-        path = out / results.run_slug(row["agent"], row["map"]) / "curves.npz"
-        if not path.exists():
-            continue
-        with np.load(path) as c:
+        c = _run_folder(out, row).read_curves()
+        if c is not None:
             episode = c["episode"]
             axes[0].plot(episode, c["mean_return"].mean(-1), label=row["agent"])
             if "e_orig" in c:
@@ -140,8 +160,11 @@ def _curves(out: Path, rows, map_name, folder):
 
 def _heatmaps(out: Path, row, folder: Path) -> list[str]:
     track = load_track(row["map"])
-    with np.load(out / results.run_slug(row["agent"], row["map"]) / "best.npz") as best:
-        maps = {k: best[k] for k in best.files}
+    maps = _run_folder(out, row).read_best()
+    if maps is None:
+        raise ReportError(
+            f"{_run_folder(out, row).path} has no best.npz: its final evaluation did not finish"
+        )
     names = []
     base = f"{row['agent']}_{row['map']}".replace(" ", "_").replace("=", "")
     for key, title, label in (
@@ -184,7 +207,7 @@ def read_rows(table: Path) -> list[dict]:
     if not table.exists():
         raise ReportError(f"{table} does not exist: run the sweep first")
     try:
-        rows = results.read_table(table)
+        rows = read_table(table)
     except (OSError, UnicodeDecodeError, csv.Error) as err:
         raise ReportError(f"{table} cannot be read: {err}") from None
     if not rows:
@@ -247,19 +270,19 @@ def build_report(out: Path) -> Path:
         "",
         "Per strategy, the distance limit with the best initial GRP (thesis Figures 6.x):",
         "",
-        f"![best limits]({_bars(best_rows, maps, 'initial_grp', 'initial GRP, best limit per strategy', folder, 'initial_grp_best_limit')})",
+        f"![best limits]({_bars(out, best_rows, maps, 'initial_grp', 'initial GRP, best limit per strategy', folder, 'initial_grp_best_limit')})",
         "",
         "Every agent type:",
         "",
-        f"![initial GRP]({_bars(rows, maps, 'initial_grp', 'initial GRP (best snapshot)', folder, 'initial_grp')})",
+        f"![initial GRP]({_bars(out, rows, maps, 'initial_grp', 'initial GRP (best snapshot)', folder, 'initial_grp')})",
         "",
     ]
     lines += [
-        f"![initial return]({_bars(rows, maps, 'initial_return', 'initial return', folder, 'initial_return')})",
+        f"![initial return]({_bars(out, rows, maps, 'initial_return', 'initial return', folder, 'initial_return')})",
         "",
     ]
     lines += [
-        f"![initial variance]({_bars(rows, maps, 'initial_var', 'initial return variance', folder, 'initial_var')})",
+        f"![initial variance]({_bars(out, rows, maps, 'initial_var', 'initial return variance', folder, 'initial_var')})",
         "",
     ]
     lines += ["## Learning curves", ""]
@@ -271,7 +294,7 @@ def build_report(out: Path) -> Path:
             [f"### {r['agent']} on {r['map']}", ""] + [f"![]({p})" for p in _heatmaps(out, r, folder)] + [""]
         )
     path = out / "report.md"
-    results.atomic_write_bytes(path, "\n".join(lines).encode())
+    atomic_write_bytes(path, "\n".join(lines).encode())
     return path
 
 

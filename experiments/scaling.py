@@ -19,8 +19,7 @@ import jax
 import numpy as np
 
 from agents.dqn import DQNConfig
-from dsmc.esr import RunConfig, StageConfig
-from experiments.evaluate import start_grp_curves
+from dsmc.esr import RunConfig, StageConfig, start_grp_curves
 
 
 def measure(map_name: str, noise: float, episodes: int, seeds: int) -> dict:

@@ -1,4 +1,4 @@
-"""Racetrack in JAX: tracks, the pure environment, and drawing."""
+"""Racetrack in JAX: tracks, the pure environment, the policy protocol, and drawing."""
 
 from racetrack_jax.env import (
     ACCELERATIONS,
@@ -19,6 +19,7 @@ from racetrack_jax.env import (
     is_terminal,
     outcome_reward,
 )
+from racetrack_jax.policy import FunctionPolicy, GreedyPolicy, TablePolicy, TimedTablePolicy
 from racetrack_jax.track import Track, TrackError, load_track, shipped_maps
 
 __all__ = [
@@ -34,6 +35,10 @@ __all__ = [
     "RUNNING",
     "STEP_CAP",
     "EnvParams",
+    "FunctionPolicy",
+    "GreedyPolicy",
+    "TablePolicy",
+    "TimedTablePolicy",
     "EnvState",
     "Racetrack",
     "dense_state_index",

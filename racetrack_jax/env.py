@@ -65,7 +65,9 @@ class EnvParams:
 
     ``collision``: ``"first-hit"`` (racetrackgym: the first goal or wall cell along the move
     decides) or ``"any-wall"`` (the thesis's written rule: any wall or off-map cell on the
-    move is a crash, even after a goal cell).
+    move is a crash, even after a goal cell). ``discount``: gamma of the task's returns
+    (section 2.4: 0.99), the one discount of the training records and of DSMC's returns;
+    static, like ``collision``.
     """
 
     noise_prob: float = 0.0
@@ -75,6 +77,7 @@ class EnvParams:
     crash_reward: float = -20.0
     step_reward: float = 0.0
     collision: str = struct.field(pytree_node=False, default="first-hit")
+    discount: float = struct.field(pytree_node=False, default=0.99)
 
     def __post_init__(self):
         if self.collision not in COLLISION_RULES:

@@ -9,11 +9,10 @@ import dsmc
 from agents import replay as rb
 from agents import sampling
 from agents.dqn import DQN, DQNConfig
-from agents.loop import Spec, advance, default_starts, init_state, make_starts
+from agents.loop import Spec, Transition, advance, default_starts, init_state, make_starts
 from agents.ppo import PPO, PPOConfig
 from agents.rnd import RND
-from dsmc.esr import RunConfig, StageConfig, train
-from experiments.evaluate import seed_policy, start_grp_curves
+from dsmc.esr import RunConfig, StageConfig, seed_policy, start_grp_curves, train
 from racetrack_jax import EnvParams, Racetrack, load_track
 
 NOISE = 0.1
@@ -163,7 +162,7 @@ def _chunk(action, pos=None):
     k = action.shape[0]
     pos = jnp.zeros((k, 2), jnp.int32) if pos is None else pos
     zeros = jnp.zeros((k, 2), jnp.int32)
-    return rb.Transition(
+    return Transition(
         pos=pos, vel=zeros, action=action, noisy=jnp.zeros(k, bool), next_pos=pos, next_vel=zeros,
         outcome=jnp.zeros(k, jnp.int32), region=jnp.zeros(k, jnp.int32),
     )  # fmt: skip

@@ -9,10 +9,10 @@ import pytest
 import dsmc
 from dsmc import heatmap
 from dsmc.exact import state_space
-from racetrack_jax import GOAL_REACHED, NOOP_ACTION, EnvParams, Racetrack, load_track
+from racetrack_jax import GOAL_REACHED, NOOP_ACTION, EnvParams, GreedyPolicy, Racetrack, load_track
 from racetrack_jax.track import Track, compute_features, parse_track_text
 
-GAMMA = 0.99
+GAMMA = EnvParams().discount
 
 
 def _hand_track():
@@ -210,14 +210,14 @@ class _MLP(nn.Module):
         return nn.Dense(9)(nn.relu(nn.Dense(16)(x)))
 
 
-def test_network_policy_adapters_take_new_parameters_without_recompiling():
+def test_the_greedy_policy_takes_new_parameters_without_recompiling():
     env = Racetrack(load_track("barto-small"))
     net = _MLP()
     obs = jnp.zeros((3, 15))
     params_a = net.init(jax.random.key(0), obs)
     params_b = net.init(jax.random.key(1), obs)
-    policy_a = dsmc.greedy_q_policy(net.apply, params_a)
-    policy_b = dsmc.ppo_actor_policy(net.apply, params_b)
+    policy_a = GreedyPolicy(apply_fn=net.apply, params=params_a)
+    policy_b = GreedyPolicy(apply_fn=net.apply, params=params_b)
     observed = env.observation(
         jnp.asarray(env.track.free_cells), jnp.zeros_like(jnp.asarray(env.track.free_cells))
     )

@@ -32,13 +32,13 @@ def _execute(run, key=0, seeds=None):
     """The run's final state (every seed) and its calls' results."""
     state = run.init(jax.random.key(key), seeds)
     out = list(run.calls(state))
-    return run.final(state), [result for _, result in out]
+    return run.all_seeds(state), [result for _, result in out]
 
 
 def test_schedule_first_evaluation_after_w_then_every_l_and_selection_every_u():
     run = _run(episodes=1400, W=200, U=400, method="eidp", strategy="crash", limit="regions2")
     plan = run.plan()
-    assert [c["end"] for c in plan] == list(range(100, 1401, 100))  # snapshots every 100 episodes
+    assert [c.end for c in plan] == list(range(100, 1401, 100))  # snapshots every 100 episodes
     final, out = _execute(run)
     psi = np.concatenate([r.records["psi"] for r in out])  # [blocks, S]: after each block's stages
     assert np.isnan(psi[0]).all()  # pre-training: no stage before W
@@ -182,7 +182,7 @@ def test_seed_axis_sharded_over_two_host_devices_gives_the_same_run(tmp_path):
         "    state = run.init(jax.random.key(0))\n"
         "    assert len(state.loop.episodes.sharding.device_set) == (2 if flag else 1)\n"
         "    out = [r for _, r in run.calls(state)]\n"
-        "    e = run.final(state).observer.e_orig\n"
+        "    e = run.all_seeds(state).observer.e_orig\n"
         "    np.savez(f'{sys.argv[1]}/r{int(flag)}.npz', *[r.records['discounted_return'] for r in out], e=e)\n"
     )
     tests = str(Path(__file__).parent)

@@ -1,5 +1,7 @@
+import contextlib
 import csv
 import dataclasses
+import io
 import json
 import os
 import re
@@ -7,13 +9,21 @@ import signal
 import subprocess
 import sys
 import time
+import types
 from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
 
-from experiments import sweep
+from agents.dqn import DQNConfig
+from dsmc.esr import Run, driver
+from experiments.sweep import cli
+from experiments.sweep.budget import space_memory
+from experiments.sweep.errors import SweepError
+from experiments.sweep.folder import FolderLock, RunFolder, atomic_write_json
+from experiments.sweep.presets import build_jobs, load_preset
+from experiments.sweep.runner import run_job
 
 TINY = Path(__file__).parent / "data" / "tiny.toml"
 ROOT = Path(__file__).resolve().parents[1]
@@ -30,13 +40,24 @@ def _sweep(*args, timeout=600):
     )
 
 
+def _main(*args):
+    """The command in this process (bad input needs no subprocess): returncode, stderr."""
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        try:
+            code = cli.main([*args, *([] if "--jobs" in args else ["--jobs", "1"])])
+        except SystemExit as exit_:  # argparse's usage errors
+            code = exit_.code
+    return types.SimpleNamespace(returncode=code, stderr=err.getvalue())
+
+
 def _rows(path):
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
 
 
 def test_presets_expand_to_the_thesis_grids():
-    g = sweep.build_jobs(sweep.load_preset("thesis-g"))
+    g = build_jobs(load_preset("thesis-g"))
     assert len(g) == 3 * (2 + 2 * 16)
     assert {j.config.seeds for j in g} == {5} and {j.config.episodes for j in g} == {100_000}
     assert {(j.map, j.config.noise) for j in g} == {
@@ -44,24 +65,24 @@ def test_presets_expand_to_the_thesis_grids():
         ("maze", 0.25),
         ("hansen-bigger", 0.25),
     }
-    r = sweep.build_jobs(sweep.load_preset("thesis-r"))
+    r = build_jobs(load_preset("thesis-r"))
     staged = [j for j in r if j.config.stage.staged]
     assert {j.config.stage.interval for j in staged} == {500} and {j.config.stage.error for j in staged} == {
         4.0
     }
-    ppo = sweep.build_jobs(sweep.load_preset("thesis-ppo"))
+    ppo = build_jobs(load_preset("thesis-ppo"))
     assert len(ppo) == 3 * (4 + 64) and {j.config.stage.psi_floor(j.config.learner) for j in ppo} == {0.4}
-    es = sweep.build_jobs(sweep.load_preset("es"))
+    es = build_jobs(load_preset("es"))
     assert all(j.config.random_start for j in es) and {j.config.stage.method for j in es} == {
         "none",
         "eid",
         "epr",
     }
     assert {j.slug for j in g}.__len__() == len(g)
-    (five_one,) = [j for j in sweep.build_jobs(sweep.load_preset("section-5-1")) if j.agent == "EID-G"]
+    (five_one,) = [j for j in build_jobs(load_preset("section-5-1")) if j.agent == "EID-G"]
     assert five_one.map == "river-deadend" and five_one.config.stage.method == "eid"
     assert not five_one.config.random_start and five_one.config.noise == 0.5
-    hansen = sweep.build_jobs(sweep.load_preset("hansen"))
+    hansen = build_jobs(load_preset("hansen"))
     assert {j.config.stage.method for j in hansen} == {"none", "eidp", "eprp"}
     assert {j.config.stage.limit for j in hansen if j.config.stage.restarts} == {"regions2"}
 
@@ -71,22 +92,22 @@ def test_collision_rule_is_a_run_option(tmp_path):
     preset.write_text(
         TINY.read_text().replace("random_start = false", 'random_start = false\ncollision = "any-wall"')
     )
-    jobs = sweep.build_jobs(sweep.load_preset(str(preset)))
+    jobs = build_jobs(load_preset(str(preset)))
     assert {j.config.collision for j in jobs} == {"any-wall"}
-    assert sweep.Run(jobs[0].config).env_params.collision == "any-wall"
+    assert Run(jobs[0].config).env_params.collision == "any-wall"
     preset.write_text(preset.read_text().replace('"any-wall"', '"sideways"'))
-    with pytest.raises(sweep.SweepError, match="collision must be one of"):
-        sweep.build_jobs(sweep.load_preset(str(preset)))
+    with pytest.raises(SweepError, match="collision must be one of"):
+        build_jobs(load_preset(str(preset)))
 
 
 def test_a_grid_that_cannot_fit_in_memory_is_refused_before_it_starts(tmp_path):
     preset = tmp_path / "huge.toml"
     text = TINY.read_text().replace("episodes = 400", "episodes = 100000").replace("capacity = 65536\n", "")
     preset.write_text(text.replace("seeds = 2", "seeds = 4000"))
-    result = _sweep("--preset", str(preset), "--out", str(tmp_path / "o"), timeout=120)
+    result = _main("--preset", str(preset), "--out", str(tmp_path / "o"))
     assert result.returncode == 2, result.stderr[-2000:]
     assert re.search(
-        r"error: run DQN__barto-small needs [\d.]+ GiB of replay memory \(4000 seeds", result.stderr
+        r"error: run DQN__barto-small__0.1 needs [\d.]+ GiB of replay memory \(4000 seeds", result.stderr
     )
     assert not (tmp_path / "o" / "results.csv").exists() and not list((tmp_path / "o").glob("*/config.json"))
 
@@ -120,7 +141,7 @@ def test_sweep_resumes_after_sigkill_with_the_same_table(tmp_path):
     while time.time() < deadline and any(_alive(p) for p in children):
         time.sleep(0.2)
     assert children and not any(_alive(p) for p in children)  # the workers died with the sweep
-    assert not (killed / "EIDP-G_crash_single__barto-small" / "summary.json").exists()
+    assert not (killed / "EIDP-G_crash_single__barto-small__0.1" / "summary.json").exists()
     again = _sweep("--preset", str(TINY), "--out", str(killed), "--no-report")
     assert again.returncode == 0, again.stderr
     assert _rows(killed / "results.csv") == _rows(whole / "results.csv")
@@ -149,7 +170,7 @@ def test_sweep_resumes_after_sigkill_with_the_same_table(tmp_path):
     ],
 )
 def test_bad_input_exits_2_with_a_message(tmp_path, args, message):
-    result = _sweep(*args, "--out", str(tmp_path / "out"), timeout=120)
+    result = _main(*args, "--out", str(tmp_path / "out"))
     assert result.returncode == 2 and message in result.stderr
     assert not (tmp_path / "out" / "results.csv").exists()
 
@@ -157,21 +178,19 @@ def test_bad_input_exits_2_with_a_message(tmp_path, args, message):
 def test_malformed_preset_and_unknown_strategy(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("episodes = [\n")
-    result = _sweep("--preset", str(bad), "--out", str(tmp_path / "o"), timeout=120)
+    result = _main("--preset", str(bad), "--out", str(tmp_path / "o"))
     assert result.returncode == 2 and "malformed TOML" in result.stderr
     bad.write_text(TINY.read_text().replace('strategy = ["crash"]', 'strategy = ["teleport"]'))
-    result = _sweep("--preset", str(bad), "--out", str(tmp_path / "o"), timeout=120)
+    result = _main("--preset", str(bad), "--out", str(tmp_path / "o"))
     assert result.returncode == 2 and "strategy in" in result.stderr
 
 
 def test_out_holding_a_different_config_is_refused(tmp_path):
     out = tmp_path / "out"
-    first = sweep.build_jobs(sweep.load_preset(str(TINY)))
-    sweep.results.atomic_write_json(
-        out / "sweep.json", {"preset": "x", "jobs": {first[0].slug: {"agent": "other"}}}
-    )
-    sweep.results.atomic_write_json(out / first[0].slug / "config.json", {"agent": "other"})  # it ran
-    result = _sweep("--preset", str(TINY), "--out", str(out), timeout=120)
+    first = build_jobs(load_preset(str(TINY)))
+    atomic_write_json(out / "sweep.json", {"preset": "x", "jobs": {first[0].slug: {"agent": "other"}}})
+    atomic_write_json(out / first[0].slug / "config.json", {"agent": "other"})  # it ran
+    result = _main("--preset", str(TINY), "--out", str(out))
     assert result.returncode == 2 and "holds results of a different config" in result.stderr
 
 
@@ -233,11 +252,11 @@ def test_a_diverged_run_stops_with_a_clear_error_and_keeps_its_calls(tmp_path):
     assert result.returncode == 2, result.stderr[-2000:]
     line = result.stderr.strip().splitlines()[-1]
     assert re.match(
-        r"error: run DQN__barto-small: seed \d diverged in call (\d+) \(episodes \d+-\d+\)", line
+        r"error: run DQN__barto-small__0.1: seed \d diverged in call (\d+) \(episodes \d+-\d+\)", line
     ), line
     assert "non-finite network parameters" in line and "Traceback" not in result.stderr
     call = int(re.search(r"in call (\d+)", line).group(1))
-    run = out / "DQN__barto-small"
+    run = out / "DQN__barto-small__0.1"
     kept = sorted(p.name for p in run.glob("call-*.npz"))
     assert kept == [f"call-{i:04d}.npz" for i in range(call)]  # the finished calls, none after
     assert (run / "diverged.json").exists() and not (run / "summary.json").exists()
@@ -247,22 +266,22 @@ def test_a_diverged_run_stops_with_a_clear_error_and_keeps_its_calls(tmp_path):
     again = _sweep("--preset", str(fixed), "--out", str(out), "--no-report")
     assert again.returncode == 0, again.stderr[-2000:]
     assert {r["agent"] for r in _rows(out / "results.csv")} == {"DQN", "EIDP-G crash single"}
-    assert not list(out.glob("*/checkpoint.npz"))  # a finished run leaves no checkpoint behind
+    assert not list(out.glob("*/checkpoint.pkl"))  # a finished run leaves no checkpoint behind
 
 
 def test_mark_masks_diverged_seeds_out_of_the_best_snapshot(tmp_path, monkeypatch):
     """With on_divergence = "mark" a diverged seed trains on, is logged, and its snapshots
     are never chosen; the results row names it."""
     preset = _divergent_preset(tmp_path, lr="8.0e-4", extra='on_divergence = "mark"')
-    job = sweep.build_jobs(sweep.load_preset(str(preset)), episodes=200)[0]
+    job = build_jobs(load_preset(str(preset)), episodes=200)[0]
     calls = []
 
     def seed0_diverges_from_call_1(records):
         calls.append(1)
         return {0: "non-finite network parameters (test)"} if len(calls) >= 2 else {}
 
-    monkeypatch.setattr(sweep, "diverged", seed0_diverges_from_call_1)
-    summary = sweep.run_job(job, tmp_path / "out")
+    monkeypatch.setattr(driver, "diverged", seed0_diverges_from_call_1)
+    summary = run_job(job, tmp_path / "out")
     assert summary["row"]["diverged_seeds"] == "0" and summary["row"]["best_seed"] == 1
     assert summary["diverged_seeds"] == [0] and list(summary["best_by_seed"]) == ["1"]
     log = (tmp_path / "out" / job.slug / "log.txt").read_text()
@@ -274,15 +293,15 @@ def test_train_marks_or_stops_on_divergence():
 
     config = RunConfig(
         map="barto-small", episodes=200, seeds=2, snapshot_every=100, stage=StageConfig(L=100),
-        dqn=sweep.DQNConfig(lr=1e12, batch_size=64), on_divergence="mark",
+        dqn=DQNConfig(lr=1e12, batch_size=64), on_divergence="mark",
     )  # fmt: skip
     _, records = train(config, jax.random.key(0))
     assert records["diverged_seeds"] == [0, 1]
     assert records["discounted_return"].shape == (2, 200)  # marked seeds train to the end
     assert not records["calls"][-1]["params_finite"].any() and records["calls"][0]["loss"].shape == (2,)
-    with pytest.raises(DivergenceError, match=r"seed 0 diverged in episodes 0-100: non-finite network"):
+    with pytest.raises(DivergenceError, match=r"seed 0 diverged in call 0 \(episodes 0-100\): non-finite network"):
         train(dataclasses.replace(config, on_divergence="stop"), jax.random.key(0))
-    normal = dataclasses.replace(config, dqn=sweep.DQNConfig(batch_size=64), on_divergence="stop")
+    normal = dataclasses.replace(config, dqn=DQNConfig(batch_size=64), on_divergence="stop")
     _, records = train(normal, jax.random.key(0))
     assert records["diverged_seeds"] == [] and all(c["params_finite"].all() for c in records["calls"])
     assert all(np.isfinite(c["loss"]).all() and (c["q_abs_max"] > 0).all() for c in records["calls"])
@@ -295,12 +314,12 @@ def test_colliding_agent_folders_and_an_out_that_is_a_file_are_refused(tmp_path)
         + '\n[[agents]]\nname = "DQN_a"\nlearner = "dqn"\nmethod = "none"\n'
     )
     with pytest.raises(
-        sweep.SweepError, match="agents 'DQN a' and 'DQN_a' map to the same folder 'DQN_a__barto-small'"
+        SweepError, match="agents 'DQN a' and 'DQN_a' map to the same folder 'DQN_a__barto-small__0.1'"
     ):
-        sweep.build_jobs(sweep.load_preset(str(preset)))
+        build_jobs(load_preset(str(preset)))
     out = tmp_path / "file"
     out.write_text("not a folder")
-    result = _sweep("--preset", str(TINY), "--out", str(out), timeout=120)
+    result = _main("--preset", str(TINY), "--out", str(out))
     assert result.returncode == 2 and f"error: --out {out} is a file, not a folder" in result.stderr
 
 
@@ -353,20 +372,17 @@ def test_presets_are_strict(tmp_path, old, new, message):
     preset = tmp_path / "p.toml"
     assert old in TINY.read_text()
     preset.write_text(TINY.read_text().replace(old, new, 1))
-    with pytest.raises(sweep.SweepError) as err:
-        sweep.build_jobs(sweep.load_preset(str(preset)))
-    assert message in str(err.value) and str(preset) in str(err.value) or "agent" in str(err.value), str(
-        err.value
-    )
-    assert message in str(err.value), str(err.value)
+    with pytest.raises(SweepError) as err:
+        build_jobs(load_preset(str(preset)))
+    assert message in str(err.value) and str(preset) in str(err.value), str(err.value)
 
 
 def test_a_missing_preset_file_says_so_and_layer_sizes_are_read(tmp_path):
-    with pytest.raises(sweep.SweepError, match="no such preset file"):
-        sweep.load_preset(str(tmp_path / "absent.toml"))
+    with pytest.raises(SweepError, match="no such preset file"):
+        load_preset(str(tmp_path / "absent.toml"))
     preset = tmp_path / "p.toml"
     preset.write_text(TINY.read_text().replace("batch_size = 64", "batch_size = 64\nhidden = [32, 32]"))
-    assert {j.config.dqn.hidden for j in sweep.build_jobs(sweep.load_preset(str(preset)))} == {(32, 32)}
+    assert {j.config.dqn.hidden for j in build_jobs(load_preset(str(preset)))} == {(32, 32)}
 
 
 def test_an_unreachable_ray_address_is_a_clear_error(tmp_path):
@@ -408,27 +424,28 @@ def test_one_table_per_folder_a_lock_and_corrupt_files(tmp_path):
         "EIDP-G crash single",
     ]  # both commands' runs
     # a second sweep on a locked folder fails at once, naming the holder
-    with sweep.FolderLock(out):
-        locked = _sweep("--preset", str(dqn_only), "--out", str(out), *short, timeout=120)
+    with FolderLock(out):
+        locked = _main("--preset", str(dqn_only), "--out", str(out), *short)
     assert (
         locked.returncode == 2 and f"another sweep (pid {os.getpid()}) is running on {out}" in locked.stderr
     )
     # corrupt state names its file and the way out
     (out / "sweep.json").write_text("{ not json")
-    broken = _sweep("--preset", str(dqn_only), "--out", str(out), *short, timeout=120)
+    broken = _main("--preset", str(dqn_only), "--out", str(out), *short)
     assert broken.returncode == 2 and f"{out / 'sweep.json'} is corrupt or unreadable" in broken.stderr
     (out / "sweep.json").unlink()
-    run = out / "DQN__barto-small"
+    run = out / "DQN__barto-small__0.1"
     (run / "summary.json").unlink()  # unfinished again: it resumes from its checkpoint...
-    sweep.results.save_checkpoint(run / "checkpoint.npz", {"unrelated": np.zeros(3)}, calls=np.int64(1))
-    mismatch = _sweep("--preset", str(dqn_only), "--out", str(out), *short, timeout=120)
+    other = Run(build_jobs(load_preset(str(TINY)), episodes=200)[1].config)  # another run's state
+    RunFolder(out, run.name).save_checkpoint(other.checkpoint(other.init(jax.random.key(0))), {})
+    mismatch = _main("--preset", str(dqn_only), "--out", str(out), *short)
     assert mismatch.returncode == 2 and "does not match this run's state" in mismatch.stderr
-    assert "--restart-run DQN__barto-small" in mismatch.stderr and "Traceback" not in mismatch.stderr
-    (run / "checkpoint.npz").write_bytes(b"garbage")
-    corrupt = _sweep("--preset", str(dqn_only), "--out", str(out), *short, timeout=120)
-    assert corrupt.returncode == 2 and "checkpoint.npz is corrupt" in corrupt.stderr
+    assert "--restart-run DQN__barto-small__0.1" in mismatch.stderr and "Traceback" not in mismatch.stderr
+    (run / "checkpoint.pkl").write_bytes(b"garbage")
+    corrupt = _main("--preset", str(dqn_only), "--out", str(out), *short)
+    assert corrupt.returncode == 2 and "checkpoint.pkl is corrupt" in corrupt.stderr
     restarted = _sweep(
-        "--preset", str(dqn_only), "--out", str(out), *short, "--restart-run", "DQN__barto-small"
+        "--preset", str(dqn_only), "--out", str(out), *short, "--restart-run", "DQN__barto-small__0.1"
     )
     assert restarted.returncode == 0, restarted.stderr[-2000:]
     assert [r["agent"] for r in _rows(out / "results.csv")] == ["DQN", "EIDP-G crash single"]
@@ -447,20 +464,19 @@ def test_one_table_per_folder_a_lock_and_corrupt_files(tmp_path):
 
 def test_missing_call_files_are_found_at_resume(tmp_path):
     out = tmp_path / "out"
-    job = sweep.build_jobs(sweep.load_preset(str(TINY)), episodes=200)[0]
-    sweep.run_job(job, out)
+    job = build_jobs(load_preset(str(TINY)), episodes=200)[0]
+    run_job(job, out)
     run = out / job.slug
     (run / "summary.json").unlink()
-    assert not (run / "checkpoint.npz").exists()  # a finished run left none; make an unfinished one
-    plan_run = sweep.Run(job.config)
+    assert not (run / "checkpoint.pkl").exists()  # a finished run left none; make an unfinished one
+    plan_run = Run(job.config)
     state = plan_run.init(jax.random.key(0))
     state.emitted = 2
     state.position = dict.fromkeys(state.position, 2)
-    full, extra = plan_run.checkpoint(state)
-    sweep.results.save_checkpoint(run / "checkpoint.npz", full, calls=np.int64(2), **extra)
+    RunFolder(out, job.slug).save_checkpoint(plan_run.checkpoint(state), {})
     (run / "call-0001.npz").unlink()
-    with pytest.raises(sweep.SweepError, match=r"call-0001.npz is missing; run again with --restart-run"):
-        sweep.run_job(job, out)
+    with pytest.raises(SweepError, match=r"call-0001.npz is missing; run again with --restart-run"):
+        run_job(job, out)
 
 
 def test_a_map_whose_exact_state_space_cannot_fit_is_refused_before_training(tmp_path):
@@ -471,14 +487,14 @@ def test_a_map_whose_exact_state_space_cannot_fit_is_refused_before_training(tmp
     preset = tmp_path / "huge.toml"
     text = TINY.read_text()
     preset.write_text(text.split("[[maps]]")[0] + maps + "[stage]" + text.split("[stage]")[1])
-    result = _sweep("--preset", str(preset), "--out", str(tmp_path / "o"), timeout=120)
+    result = _main("--preset", str(preset), "--out", str(tmp_path / "o"))
     assert result.returncode == 2, result.stderr[-2000:]
     assert re.search(
         r"GiB for the exact state space, more than this machine's [\d.]+ GiB allow", result.stderr
     )
     assert not list((tmp_path / "o").glob("*/config.json"))
-    plain = [j for j in sweep.build_jobs(sweep.load_preset(str(preset))) if not j.config.stage.staged]
-    assert sweep.space_memory(plain[0], "smc") == 0 and sweep.space_memory(plain[0], "exact") > 2**34
+    plain = [j for j in build_jobs(load_preset(str(preset))) if not j.config.stage.staged]
+    assert space_memory(plain[0], "smc") == 0 and space_memory(plain[0], "exact") > 2**34
 
 
 def test_ctrl_c_stops_with_one_line(tmp_path):
@@ -508,4 +524,4 @@ def test_every_method_is_judged_on_the_same_snapshots():
         config = RunConfig(map="barto-small", episodes=1000, seeds=1, snapshot_every=300, stage=stage)
         plan = Run(config).plan()
         assert len(plan) == calls
-        assert [step["end"] for step in plan if step["snapshot"]] == [300, 600, 900, 1000]
+        assert [call.end for call in plan if call.snapshot] == [300, 600, 900, 1000]

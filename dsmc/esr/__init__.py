@@ -1,12 +1,28 @@
 """DSMC evaluation stages with restart (thesis chapters 4-5) on top of ``agents``: the
-stage rules and evaluation engine (``stages``), pseudo initial states (``pseudo``) and a
-whole run with its driver (``run``)."""
+stage rules and evaluation engine (``stages``), pseudo initial states (``pseudo``), the
+run's configuration (``config``), the ESR state and its stage hooks (``hooks``), and the
+run driver with ``train`` (``driver``)."""
 
-from dsmc.esr.run import CallResult, DivergenceError, Run, RunConfig, RunState, diverged, replay_memory, train
+from dsmc.esr.config import RunConfig, replay_memory
+from dsmc.esr.driver import (
+    Call,
+    CallResult,
+    Checkpoint,
+    DivergenceError,
+    Run,
+    RunState,
+    diverged,
+    seed_policy,
+    start_grp_curves,
+    train,
+    watch_divergence,
+)
 from dsmc.esr.stages import StageConfig
 
 __all__ = [
+    "Call",
     "CallResult",
+    "Checkpoint",
     "DivergenceError",
     "Run",
     "RunConfig",
@@ -14,5 +30,8 @@ __all__ = [
     "StageConfig",
     "diverged",
     "replay_memory",
+    "seed_policy",
+    "start_grp_curves",
     "train",
+    "watch_divergence",
 ]

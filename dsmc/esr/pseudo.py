@@ -138,14 +138,16 @@ class Candidates:
 
 
 class Strategy:
-    """One pseudo-state strategy: ``observe`` adds a transition's candidate to C,
-    ``scores`` ranks C's states for the distance-limited selection (higher first, -inf:
-    not in C). ``uniforms``: uniforms per step that ``observe`` needs."""
+    """One pseudo-state strategy: ``observe(c, step, state, fresh)`` adds the candidate of
+    one observed step (``agents.loop.ObservedStep``; ``state``: its state index, ``fresh``:
+    whether it may be a candidate, i.e. the seed moved and the state is no original) to C;
+    ``scores`` ranks C's states for the distance-limited selection (higher first, -inf: not
+    in C). ``uniforms``: uniforms per step that ``observe`` needs."""
 
     uniforms = 0
 
     def __init__(self, ctx):
-        self.ctx = ctx  # env, env_params, space, config, original
+        self.ctx = ctx  # a dsmc.esr.hooks.StageContext
 
     def init(self, key) -> Candidates:
         size = self.ctx.space.size
@@ -167,8 +169,8 @@ class RandomStrategy(Strategy):
 
     uniforms = 1
 
-    def observe(self, c, learner, lstate, item, info, state, fresh, active, u):
-        keep = fresh & (u[0] < 0.5)
+    def observe(self, c, step, state, fresh):
+        keep = fresh & (step.u[0] < 0.5)
         return c.replace(count=c.count.at[state].add(keep.astype(jnp.int32)))
 
     def scores(self, c, key):
@@ -182,8 +184,8 @@ class CrashStrategy(Strategy):
     size is the number of distinct states in it that preceded a crash, and its random
     member is drawn uniformly among them; ``multiset`` counts every crash."""
 
-    def observe(self, c, learner, lstate, item, info, state, fresh, active, u):
-        n, original = self.ctx.config.crash_n, self.ctx.original
+    def observe(self, c, step, state, fresh):
+        n, original, item, active = self.ctx.config.crash_n, self.ctx.original, step.item, step.active
         ring = c.ring.at[c.ep_t % n].set(state)
         back = jnp.where(c.ep_t + 1 >= n, ring[(c.ep_t + 1) % n], ring[0])  # s_{t+1-n}, or s_0
         crashed = active & (item.outcome == CRASHED) & ~original[back]
@@ -209,13 +211,13 @@ class ValueStrategy(Strategy):
     wants of it ("a significant drop ... indicates that the agent became unlikely to reach a
     goal state"); a terminal value of 0 would rank a goal step among the largest drops."""
 
-    def observe(self, c, learner, lstate, item, info, state, fresh, active, u):
-        env, params = self.ctx.env, self.ctx.env_params
+    def observe(self, c, step, state, fresh):
+        env, params, learner, item = self.ctx.env, self.ctx.env_params, self.ctx.learner, step.item
         next_obs = env.observation(item.next_pos, item.next_vel)
         reward = outcome_reward(item.outcome, params)
         terminal = is_terminal(item.outcome, learner.config.cap_terminal)
-        next_value = jnp.where(terminal, reward, learner.value(lstate, next_obs))
-        quality = info["value"] - next_value
+        next_value = jnp.where(terminal, reward, learner.value(step.learner_state, next_obs))
+        quality = step.info["value"] - next_value
         return c.replace(qual=c.qual.at[state].max(jnp.where(fresh, quality, NEG)))
 
     def scores(self, c, key):
@@ -233,10 +235,10 @@ class NoveltyStrategy(Strategy):
     def init(self, key):
         return super().init(key).replace(rnd=self.rnd.init(key))
 
-    def observe(self, c, learner, lstate, item, info, state, fresh, active, u):
-        obs = self.ctx.env.observation(item.pos, item.vel)
+    def observe(self, c, step, state, fresh):
+        obs = self.ctx.env.observation(step.item.pos, step.item.vel)
         novelty = self.rnd.novelty(c.rnd, obs)
-        rnd = self.rnd.train(c.rnd, obs, active.astype(jnp.float32))
+        rnd = self.rnd.train(c.rnd, obs, step.active.astype(jnp.float32))
         return c.replace(qual=c.qual.at[state].max(jnp.where(fresh, novelty, NEG)), rnd=rnd)
 
     def scores(self, c, key):
@@ -287,11 +289,12 @@ class PseudoStates:
             sets=jnp.int32(0),
         )
 
-    def observe(self, c: Candidates, learner, lstate, item, info, active, u) -> Candidates:
-        """selectCandidate: the transition's state, if it is no original initial state."""
-        state = self.ctx.space.index(item.pos, item.vel)
-        fresh = active & (state >= 0) & ~self.ctx.original[jnp.maximum(state, 0)]
-        return self.strategy.observe(c, learner, lstate, item, info, jnp.maximum(state, 0), fresh, active, u)
+    def observe(self, c: Candidates, step) -> Candidates:
+        """selectCandidate: the observed step's state (``agents.loop.ObservedStep``), if it
+        is no original initial state."""
+        state = self.ctx.space.index(step.item.pos, step.item.vel)
+        fresh = step.active & (state >= 0) & ~self.ctx.original[jnp.maximum(state, 0)]
+        return self.strategy.observe(c, step, jnp.maximum(state, 0), fresh)
 
     def select(self, c: Candidates, p: PseudoSet, key) -> tuple[Candidates, PseudoSet]:
         """P_{j+1} from the candidates, topped up from earlier sets, archived; C cleared."""

@@ -12,8 +12,8 @@ from flax import struct
 
 from dsmc.bounds import sample_size
 from dsmc.exact import policy_values
-from dsmc.policies import TablePolicy
 from dsmc.smc import rollout_sums
+from racetrack_jax.policy import TablePolicy
 
 METHODS = ("none", "eid", "epr", "eidp", "eprp")
 PROPERTIES = ("grp", "return")

@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 
 from agents import replay as rb
+from agents.loop import Transition
 from experiments.bench.harness import interleaved, median_ratio
 
 
@@ -25,7 +26,7 @@ def run(args) -> dict:
     tree vs flashbax's prioritised flat buffer."""
     capacity, batch, k, n_seeds, cycles = 1 << args.log_capacity, 512, 4, 5, 200
     zeros2 = jnp.zeros((k, 2), jnp.int8)
-    chunk = rb.Transition(
+    chunk = Transition(
         pos=zeros2, vel=zeros2, action=jnp.zeros(k, jnp.int8), noisy=jnp.zeros(k, bool), next_pos=zeros2,
         next_vel=zeros2, outcome=jnp.zeros(k, jnp.int8), region=jnp.zeros(k, jnp.int32),
     )  # fmt: skip

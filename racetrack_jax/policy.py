@@ -1,4 +1,8 @@
-"""Deterministic policies as pytrees: ``policy(obs float32[..., 15]) -> int32[...]`` actions.
+"""The policy protocol: a deterministic policy is a pytree callable on observations,
+``policy(obs float32[..., 15]) -> int32[...]`` actions, or, with ``timed = True``,
+``policy(obs, t)`` (a plan that depends on the steps taken). The learners hand out
+``GreedyPolicy``s, the model checker (``dsmc``) evaluates any policy of this protocol, so
+both depend on this module and not on each other.
 
 Parameters are pytree leaves, so a jitted evaluation takes a new network's parameters
 without recompiling, and the same objects run inside the training loop's jit.
@@ -13,7 +17,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from racetrack_jax import NOOP_ACTION
+from racetrack_jax.env import NOOP_ACTION
 
 
 @struct.dataclass
@@ -29,7 +33,8 @@ class GreedyPolicy:
 
 @struct.dataclass
 class TablePolicy:
-    """An action per state of a ``StateSpace`` (see ``dsmc.exact``); no-op elsewhere."""
+    """An action per state of a state space (``dsmc.exact.StateSpace``: ``index`` maps
+    (pos, vel) to a state index, -1 outside); no-op elsewhere."""
 
     index: Any  # the space's dense (pos, vel) -> state index lookup
     actions: jax.Array  # int32[S]
@@ -74,16 +79,6 @@ class FunctionPolicy:
 
     def __call__(self, obs: jax.Array) -> jax.Array:
         return jnp.asarray(self.fn(obs), jnp.int32)
-
-
-def greedy_q_policy(apply_fn: Callable, params: Any) -> GreedyPolicy:
-    """Greedy policy of a Q-network: ``apply_fn(params, obs) -> float[..., 9]``."""
-    return GreedyPolicy(apply_fn=apply_fn, params=params)
-
-
-def ppo_actor_policy(apply_fn: Callable, params: Any) -> GreedyPolicy:
-    """Deterministic (argmax) policy of a PPO actor: ``apply_fn(params, obs) -> logits[..., 9]``."""
-    return GreedyPolicy(apply_fn=apply_fn, params=params)
 
 
 def as_policy(policy) -> Any:

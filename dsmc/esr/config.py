@@ -1,0 +1,98 @@
+"""A whole run's configuration (``RunConfig``): task, budget, seeds, learner and its
+hyperparameters, the stage method; and what follows from it without building the run (the
+replay a method needs, the replay's memory)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from agents.dqn import DQN, DQNConfig
+from agents.ppo import PPOConfig
+from dsmc.esr.stages import StageConfig
+from racetrack_jax import COLLISION_RULES, EnvParams, Racetrack, load_track
+
+LEARNERS = ("dqn", "dqnpr", "ppo")
+DIVERGENCE_ACTIONS = ("stop", "mark")
+
+
+def replay_mode(learner: str, stage: StageConfig) -> str:
+    """The DQN replay a (learner, method) needs: EPR's region priorities, DQNPR's TD ones."""
+    if stage.needs_region_priorities:
+        return "region"
+    return "td" if learner == "dqnpr" else "uniform"
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    """A whole run: task, budget, seeds, the learner and its hyperparameters, the stage
+    method. ``dqn.replay`` follows from ``learner`` and the method unless set; a setting
+    that contradicts them is refused."""
+
+    map: str = "maze"
+    noise: float = 0.25
+    random_start: bool = False
+    max_steps: int = 100
+    episodes: int = 100_000
+    seeds: int = 5
+    learner: str = "dqn"
+    stage: StageConfig = StageConfig()
+    dqn: DQNConfig = DQNConfig()
+    ppo: PPOConfig = PPOConfig()
+    snapshot_every: int = 1_000
+    collision: str = "first-hit"  # racetrackgym's rule, or "any-wall" (the thesis's written one)
+    on_divergence: str = "stop"  # a seed's non-finite parameters stop the run, or "mark" it
+    shard_seeds: bool = False  # lay the seed axis over the local devices
+
+    def __post_init__(self):
+        if self.episodes < 1 or self.seeds < 1 or self.max_steps < 1 or self.snapshot_every < 1:
+            raise ValueError("episodes, seeds, max_steps and snapshot_every must be positive")
+        if not 0 <= self.noise <= 1:
+            raise ValueError(f"noise must lie in [0, 1], got {self.noise}")
+        for name, allowed in (
+            ("learner", LEARNERS),
+            ("collision", COLLISION_RULES),
+            ("on_divergence", DIVERGENCE_ACTIONS),
+        ):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        stage = self.stage
+        if stage.needs_region_priorities and self.learner == "ppo":
+            raise ValueError(f"{stage.method} needs a replay buffer: use it with dqn or dqnpr, not ppo")
+        wanted = replay_mode(self.learner, stage)
+        if self.learner != "ppo" and self.dqn.replay not in (None, wanted):
+            raise ValueError(
+                f"learner {self.learner!r} with method {stage.method!r} needs replay {wanted!r}, "
+                f"not {self.dqn.replay!r} (leave it unset)"
+            )
+        if self.stage.psi_floor(self.learner) > 1 - stage.psi_max:
+            raise ValueError(f"psi_min ({stage.psi_floor(self.learner)}) must be at most 1 - psi_max")
+        block = stage.interval
+        if self.episodes % block:
+            raise ValueError(f"episodes ({self.episodes}) must be a multiple of L ({block})")
+        if self.snapshot_every % block:
+            raise ValueError(f"snapshot_every ({self.snapshot_every}) must be a multiple of L ({block})")
+
+    @property
+    def env_params(self) -> EnvParams:
+        """The task's parameters; the discount is the learner's gamma, so that training, the
+        records and DSMC's returns use one discount."""
+        gamma = self.ppo.gamma if self.learner == "ppo" else self.dqn.gamma
+        return EnvParams(
+            noise_prob=self.noise,
+            max_steps=self.max_steps,
+            random_start=self.random_start,
+            collision=self.collision,
+            discount=gamma,
+        )
+
+    @property
+    def dqn_config(self) -> DQNConfig:
+        return dataclasses.replace(self.dqn, replay=replay_mode(self.learner, self.stage))
+
+
+def replay_memory(config: RunConfig) -> float:
+    """Bytes of replay memory of a whole run (every seed), without building the run."""
+    if config.learner == "ppo":
+        return 0.0
+    env = Racetrack(load_track(config.map))
+    return config.seeds * DQN(env, config.env_params, config.dqn_config, config.episodes).replay_bytes

@@ -1,0 +1,437 @@
+"""The run driver: one training run, plain or with DSMC stages, planned as calls that end
+at snapshot boundaries (and at W and the selection points), stepped by jitted calls of the
+seed-vmapped loop (``agents.loop``), handed out one call at a time once every seed has
+finished it (``Run.calls`` / ``Run.run``); the one divergence policy; ``train`` and
+``start_grp_curves``, the two ways to run a config whole.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from collections.abc import Callable, Iterator
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+import dsmc
+from agents import loop
+from agents.dqn import DQN
+from agents.ppo import PPO
+from dsmc.esr.config import RunConfig
+from dsmc.esr.hooks import ESRHooks
+from racetrack_jax import Racetrack, load_track
+
+
+@dataclasses.dataclass(frozen=True)
+class Call:
+    """One planned call: episodes (start, end]; ``snapshot``: whether its parameters are a
+    policy snapshot of the run."""
+
+    start: int
+    end: int
+    snapshot: bool
+
+
+@dataclasses.dataclass(frozen=True)
+class CallResult:
+    """What one planned call hands out, every seed stacked in seed order: ``records``
+    (per block [blocks, S, L]: discounted_return, length, outcome, region; e_orig
+    [blocks, S, R_O] and psi [blocks, S] in staged runs, NaN in pre-training; per seed [S]:
+    loss, q_abs_max, params_finite), ``selections`` ([n, S, ...] for the n U-stages in the
+    call: ``dsmc.esr.hooks.Selections``' fields; ``episode`` [n]), ``params`` (the snapshot:
+    the policy's parameter leaves [S, ...]), and the work since the last call was handed
+    out: ``useful_steps`` (environment steps the seeds took) and ``computed_steps`` (seed
+    slots the jitted calls computed)."""
+
+    records: dict
+    selections: dict
+    params: list
+    useful_steps: int
+    computed_steps: int
+
+    @property
+    def useful_fraction(self) -> float:
+        return self.useful_steps / max(self.computed_steps, 1)
+
+
+@struct.dataclass
+class SeedCall:
+    """One seed's results of one planned call (numpy), kept until every seed has it."""
+
+    records: dict  # per block [blocks, L] of loop.RECORDS; per call: loss, q_abs_max, params_finite
+    params: list  # the policy's parameter leaves
+    selections: dict  # [n, ...] per Selections field ({} without restarts)
+    selection_episode: np.ndarray  # int64[n]
+
+
+@dataclasses.dataclass
+class RunState:
+    """A run between jitted calls: the seeds still training (``loop``, one row each, seed
+    ``rows[i]``), the final state of the seeds that are done, where each seed is in the
+    plan, the results of calls some seeds have not finished yet, and the work counters."""
+
+    loop: loop.LoopState | None
+    rows: list[int]
+    done: dict[int, loop.LoopState]
+    position: dict[int, int]  # seed -> index of the planned call it is in
+    pending: dict[int, dict[int, SeedCall]]  # call -> seed -> its results
+    emitted: int = 0  # calls handed out
+    useful: int = 0  # seed-steps taken since the last call was handed out
+    computed: int = 0  # seed slots computed since then
+
+
+@struct.dataclass
+class Checkpoint:
+    """A RunState as one pytree (what a run folder saves and loads generically): every
+    seed's loop state in seed order, and the bookkeeping as arrays and typed results."""
+
+    seeds: loop.LoopState
+    seed_ids: np.ndarray  # int64[S]
+    position: np.ndarray  # int64[S]
+    pending: tuple  # ((call, seed, SeedCall), ...)
+    work: np.ndarray  # int64[3]: emitted, useful, computed
+
+
+def _take(tree, index):
+    return jax.tree.map(lambda x: x[np.asarray(index)], tree)
+
+
+def _stack(rows: list):
+    return jax.tree.map(lambda *xs: jnp.concatenate(xs), *rows)
+
+
+class DivergenceError(RuntimeError):
+    """A seed's learner went non-finite; the message names the seed, call and values."""
+
+    def __init__(self, seed: int, index: int, call: Call, what: str):
+        self.seed, self.index, self.call, self.what = seed, index, call, what
+        super().__init__(f"seed {seed} diverged in call {index} (episodes {call.start}-{call.end}): {what}")
+
+
+def diverged(records: dict) -> dict[int, str]:
+    """{seed: what went non-finite} from a call's diagnostics (empty when all are finite)."""
+    if "params_finite" not in records:
+        return {}
+    out = {}
+    for seed, ok in enumerate(np.asarray(records["params_finite"])):
+        loss, q = float(records["loss"][seed]), float(records["q_abs_max"][seed])
+        what = [name for name, bad in (("network parameters", not ok), ("loss", not math.isfinite(loss)),
+                                       ("max |Q|", not math.isfinite(q))) if bad]  # fmt: skip
+        if what:
+            out[seed] = f"non-finite {', '.join(what)} (mean loss {loss:.3g}, max |Q| {q:.3g})"
+    return out
+
+
+def watch_divergence(records: dict, index: int, call: Call, action: str, marked: dict[int, int]) -> list[str]:
+    """The one divergence policy: a seed whose learner went non-finite in call ``index``
+    raises DivergenceError (``action`` "stop") or is marked with its first such call in
+    ``marked`` ("mark"; it trains on and is left out of the best snapshot). Returns the
+    descriptions of the newly marked seeds."""
+    news = []
+    for seed, what in diverged(records).items():
+        if action == "stop":
+            raise DivergenceError(seed, index, call, what)
+        if seed not in marked:
+            marked[seed] = index
+            news.append(str(DivergenceError(seed, index, call, what)))
+    return news
+
+
+class Run:
+    """Builds the environment, learner, ESR hooks and jitted calls of a RunConfig, and
+    drives them."""
+
+    def __init__(self, config: RunConfig):
+        self.config = cfg = config
+        self.env = Racetrack(load_track(cfg.map))
+        self.env_params = cfg.env_params
+        if cfg.learner == "ppo":
+            self.learner = PPO(self.env, self.env_params, cfg.ppo, cfg.episodes)
+        else:
+            self.learner = DQN(self.env, self.env_params, cfg.dqn_config, cfg.episodes)
+        self.staged = cfg.stage.staged
+        self.hooks = ESRHooks(cfg, self.env, self.env_params, self.learner) if self.staged else None
+        track = self.env.track
+        self.original_pos = track.free_cells if cfg.random_start else track.start_cells
+        self.n_orig = len(self.original_pos)
+        self.block = cfg.stage.interval
+        self.restarts = self.staged and cfg.stage.restarts
+        self.spec = loop.Spec(
+            env=self.env,
+            params=self.env_params,
+            learner=self.learner,
+            observer=None if self.hooks is None else self.hooks.observer,
+            block=self.block if self.staged else None,
+            total=cfg.episodes,
+        )
+        on_boundary = None if self.hooks is None else self.hooks.on_boundary
+        # the loop state is donated: replay buffers are updated in place, never copied per call
+        self._advance = jax.jit(functools.partial(loop.advance, self.spec, on_boundary), donate_argnums=0)
+        self._reset_metrics = jax.jit(self._reset_metrics_impl, donate_argnums=0)
+        # every seed's diagnostics and policy parameters: the replay is not read, not copied
+        self._snapshot = jax.jit(
+            jax.vmap(lambda ls: (self.learner.diagnostics(ls), self.learner.policy(ls).params))
+        )
+
+    @property
+    def space(self) -> dsmc.StateSpace:
+        """The exact state space of a staged run (ESR's tables live on it)."""
+        return self.hooks.space
+
+    # --- the plan ------------------------------------------------------------------------
+    def plan(self) -> list[Call]:
+        """The run as planned calls: they end at the snapshot boundaries and, in staged runs,
+        at W and at every selection point W + jU. A staged run's other calls are no
+        snapshots, so that every method of a grid picks its best policy from as many
+        snapshots as the others."""
+        cfg, stage = self.config, self.config.stage
+        ends = set(range(cfg.snapshot_every, cfg.episodes + 1, cfg.snapshot_every)) | {cfg.episodes}
+        if self.staged:
+            ends.add(min(stage.W, cfg.episodes))
+            if stage.restarts:
+                ends |= set(range(stage.W + stage.U, cfg.episodes, stage.U))
+        ends = sorted(e for e in ends if e > 0)
+        return [
+            Call(start, end, end % cfg.snapshot_every == 0 or end == cfg.episodes)
+            for start, end in zip([0, *ends[:-1]], ends, strict=True)
+        ]
+
+    # --- state ---------------------------------------------------------------------------
+    def init(self, key: jax.Array, seeds=None) -> RunState:
+        """A fresh run of ``seeds`` (default: 0 .. seeds-1; seed i uses fold_in(key, i))."""
+        seeds = list(range(self.config.seeds)) if seeds is None else list(seeds)
+        starts = self.hooks.initial_starts() if self.staged else self._plain_starts()
+        esr_init = self.hooks.init if self.staged else None
+        state = loop.init_state(self.spec, key, seeds, starts, esr_init)
+        if self.staged and self.config.stage.W == 0:  # the stage point at e = 0, before training
+            state = jax.vmap(self._stage_point_before_training)(state)
+        if self.config.shard_seeds:
+            state = loop.shard_seeds(state, len(seeds))
+        return RunState(loop=state, rows=seeds, done={}, position=dict.fromkeys(seeds, 0), pending={})
+
+    def _plain_starts(self) -> loop.Starts:
+        n = self.n_orig
+        return loop.make_starts(
+            self.original_pos, np.zeros_like(self.original_pos), np.full(n, 1.0 / n), np.ones(n)
+        )
+
+    def _stage_point_before_training(self, s: loop.LoopState) -> loop.LoopState:
+        esr, starts, key, episode = loop.after_boundary(self.spec, self.hooks.on_boundary, s)
+        return s.replace(observer=esr, starts=starts, key=key, episode=episode)
+
+    def all_seeds(self, state: RunState) -> loop.LoopState:
+        """Every seed's loop state, in seed order (the done ones and any still training)."""
+        rows = dict(state.done)
+        for i, seed in enumerate(state.rows):
+            rows[seed] = _take(state.loop, [i])
+        return _stack([rows[s] for s in sorted(rows)])
+
+    def checkpoint(self, state: RunState) -> Checkpoint:
+        """``state`` as one pytree: what ``resume`` takes back."""
+        seeds = sorted(state.position)
+        pending = tuple(
+            (c, s, r) for c, per_seed in sorted(state.pending.items()) for s, r in sorted(per_seed.items())
+        )
+        return Checkpoint(
+            seeds=self.all_seeds(state),
+            seed_ids=np.array(seeds, np.int64),
+            position=np.array([state.position[s] for s in seeds], np.int64),
+            pending=pending,
+            work=np.array([state.emitted, state.useful, state.computed], np.int64),
+        )
+
+    def resume(self, ckpt: Checkpoint) -> RunState:
+        """The RunState of a ``checkpoint``."""
+        seeds = [int(s) for s in ckpt.seed_ids]
+        position = dict(zip(seeds, (int(p) for p in ckpt.position), strict=True))
+        pending: dict[int, dict[int, SeedCall]] = {}
+        for call, seed, result in ckpt.pending:
+            pending.setdefault(int(call), {})[int(seed)] = result
+        n_calls = len(self.plan())
+        rows = [i for i, s in enumerate(seeds) if position[s] < n_calls]
+        emitted, useful, computed = (int(x) for x in ckpt.work)
+        return RunState(
+            loop=_take(ckpt.seeds, rows) if rows else None,
+            rows=[seeds[i] for i in rows],
+            done={s: _take(ckpt.seeds, [i]) for i, s in enumerate(seeds) if position[s] == n_calls},
+            position=position,
+            pending=pending,
+            emitted=emitted,
+            useful=useful,
+            computed=computed,
+        )
+
+    # --- the driver ----------------------------------------------------------------------
+    def calls(self, state: RunState) -> Iterator[tuple[int, CallResult]]:
+        """The run from ``state`` on, one planned call at a time: yields (index, result)
+        once every seed has finished the call; ``state`` is updated in place (checkpoint it
+        in the consumer). Seeds never wait: each jitted call steps until some seed reaches
+        the end of its current planned call; that seed's results are kept and it goes on;
+        a seed done with the run leaves the batch."""
+        plan = self.plan()
+        while state.emitted < len(plan):
+            if all(state.position[s] > state.emitted for s in state.position):
+                result = self._gather(state.pending.pop(state.emitted), state.useful, state.computed)
+                state.emitted += 1
+                state.useful = state.computed = 0
+                yield state.emitted - 1, result
+                continue
+            self._step(state, plan)
+
+    def run(self, state: RunState, on_call: Callable | None = None) -> RunState:
+        """The whole run from ``state``: ``on_call(index, result, state)`` after each call."""
+        for index, result in self.calls(state):
+            if on_call is not None:
+                on_call(index, result, state)
+        return state
+
+    def _step(self, state: RunState, plan: list[Call]) -> None:
+        """One jitted call over the seeds still training, and the bookkeeping after it."""
+        target = np.array([plan[state.position[s]].end for s in state.rows], np.int32)
+        steps_before = int(np.asarray(state.loop.steps).sum())
+        state.loop, chunks = self._advance(state.loop, jnp.asarray(target))
+        episodes = np.asarray(state.loop.episodes)
+        state.useful += int(np.asarray(state.loop.steps).sum()) - steps_before
+        state.computed += int(chunks) * self.learner.update_every * len(state.rows)
+        finished_call = episodes >= target
+        snapshot = self._snapshot(state.loop.learner) if finished_call.any() else None
+        for i in np.flatnonzero(finished_call):
+            seed, call = state.rows[i], state.position[state.rows[i]]
+            state.pending.setdefault(call, {})[seed] = self._seed_results(state.loop, i, plan[call], snapshot)
+            state.position[seed] = call + 1
+        state.loop = self._reset_metrics(state.loop, jnp.asarray(finished_call))
+        leaving = [i for i, s in enumerate(state.rows) if state.position[s] == len(plan)]
+        if leaving:  # a seed done with the run leaves the batch: the others do not carry it
+            staying = [i for i in range(len(state.rows)) if i not in leaving]
+            for i in leaving:
+                state.done[state.rows[i]] = _take(state.loop, [i])
+            state.loop = _take(state.loop, staying) if staying else None
+            state.rows = [state.rows[i] for i in staying]
+
+    def _reset_metrics_impl(self, s: loop.LoopState, mask: jax.Array) -> loop.LoopState:
+        def one(learner_state, m):
+            # the metrics only: not a select over the replay
+            fresh = self.learner.reset_metrics(learner_state).metrics
+            return learner_state.replace(
+                metrics=jax.tree.map(lambda a, b: jnp.where(m, a, b), fresh, learner_state.metrics)
+            )
+
+        return s.replace(learner=jax.vmap(one)(s.learner, mask))
+
+    def _seed_results(self, s: loop.LoopState, i: int, call: Call, snapshot) -> SeedCall:
+        """Row ``i``'s results of one planned call (numpy); ``snapshot``: ``self._snapshot``
+        of ``s``."""
+        block = self.block
+        records = {
+            k: np.asarray(s.records[k][i, call.start : call.end]).reshape(-1, block) for k in loop.RECORDS
+        }
+        diagnostics, params = snapshot
+        records |= {k: np.asarray(v[i]) for k, v in diagnostics.items()}
+        if self.staged:
+            blocks = slice(call.start // block + 1, call.end // block + 1)
+            records["e_orig"] = np.asarray(s.observer.e_orig_log[i, blocks])
+            records["psi"] = np.asarray(s.observer.psi_log[i, blocks])
+        selections, episodes = {}, np.zeros(0, np.int64)
+        if self.restarts:
+            js = self.hooks.selection_episodes(call.start, call.end)
+            selections = {k: np.asarray(v[i])[js] for k, v in s.observer.selections.as_dict().items()}
+            stage = self.config.stage
+            episodes = np.array([stage.W + j * stage.U for j in js], np.int64)
+        leaves = [np.asarray(p[i]) for p in jax.tree.leaves(params)]
+        return SeedCall(records=records, params=leaves, selections=selections, selection_episode=episodes)
+
+    def _gather(self, per_seed: dict[int, SeedCall], useful: int, computed: int) -> CallResult:
+        """One call's results of every seed, stacked in seed order."""
+        rows = [per_seed[s] for s in sorted(per_seed)]
+        per_block = set(loop.RECORDS) | ({"e_orig", "psi"} if self.staged else set())
+        records = {
+            k: np.stack([r.records[k] for r in rows], 1 if k in per_block else 0) for k in rows[0].records
+        }
+        selections = {}
+        if self.restarts:
+            selections = {k: np.stack([r.selections[k] for r in rows], 1) for k in rows[0].selections}
+            selections["episode"] = rows[0].selection_episode
+        params = [np.stack(leaves) for leaves in zip(*(r.params for r in rows), strict=True)]
+        return CallResult(records, selections, params, useful, computed)
+
+
+def episode_records(records: list[dict]) -> dict:
+    """The per-episode records of calls ([blocks, S, L] each) along one axis: [S, episodes]."""
+    return {
+        k: np.concatenate([np.concatenate(list(r[k]), axis=-1) for r in records], -1) for k in loop.RECORDS
+    }
+
+
+def train(config: RunConfig, key: jax.Array, seeds=None) -> tuple[loop.LoopState, dict]:
+    """A whole run: every seed's final state and the records of every call, concatenated
+    along the episode axis ([S, episodes] for the per-episode ones); ``blocks``: E(J_O) and
+    psi after each block ([blocks, S, ...], staged runs); ``stages``: each call's
+    selections; ``calls``: each call's diagnostics (mean loss, max |Q|, finite parameters,
+    per seed) and ``useful_fraction``. Divergence follows ``config.on_divergence``
+    (``watch_divergence``): DivergenceError, or the seed listed in ``diverged_seeds``.
+    ``seeds``: which seeds to run (default all; seed i uses fold_in(key, i))."""
+    run = Run(config)
+    state = run.init(key, seeds)
+    plan = run.plan()
+    episodes, blocks, stages, calls, marked = [], [], [], [], {}
+    for index, result in run.calls(state):
+        records = result.records
+        episodes.append({k: records[k] for k in loop.RECORDS})
+        if run.staged:
+            blocks.append({k: records[k] for k in ("e_orig", "psi")})
+        calls.append(
+            {k: records[k] for k in ("loss", "q_abs_max", "params_finite")}
+            | {"useful_fraction": result.useful_fraction}
+        )
+        watch_divergence(records, index, plan[index], config.on_divergence, marked)
+        stages.append(result.selections)
+    return run.all_seeds(state), {
+        **episode_records(episodes),
+        "blocks": {k: np.concatenate([b[k] for b in blocks]) for k in ("e_orig", "psi")} if blocks else {},
+        "stages": stages,
+        "calls": calls,
+        "useful_fraction": [c["useful_fraction"] for c in calls],
+        "diverged_seeds": sorted(marked),
+    }
+
+
+def seed_policy(learner, learner_states, seed: int):
+    """The greedy policy of one seed of vmapped learner states."""
+    return learner.policy(jax.tree.map(lambda x: x[seed], learner_states))
+
+
+def start_grp_curves(config: RunConfig, key: jax.Array):
+    """Train ``config`` and evaluate each seed's greedy policy exactly from the start cells
+    (same noise and step cap) at every snapshot. Returns curves float[S, snapshots] (NaN
+    from a seed's divergence on, with ``on_divergence = "mark"``), every seed's final state
+    and the per-episode records [S, episodes]; the thesis keeps each seed's best:
+    ``np.nanmax(curves, 1)``."""
+    run = Run(config)
+    state = run.init(key)
+    eval_params = run.env_params.replace(random_start=False)
+    pos, vel = dsmc.start_states(run.env)
+    template = seed_policy(run.learner, state.loop.learner, 0)
+    treedef = jax.tree.structure(template.params)
+    curves, records, marked = [], [], {}
+    plan = run.plan()
+
+    def on_call(index, result, state):
+        records.append(result.records)
+        watch_divergence(result.records, index, plan[index], config.on_divergence, marked)
+        if not plan[index].snapshot:
+            return
+        grp = []
+        for s in range(config.seeds):
+            if s in marked:
+                grp.append(float("nan"))
+                continue
+            policy = template.replace(params=jax.tree.unflatten(treedef, [p[s] for p in result.params]))
+            grp.append(float(dsmc.exact(run.env, eval_params, policy).grp_at(pos, vel).mean()))
+        curves.append(grp)
+
+    run.run(state, on_call)
+    return np.array(curves).T, run.all_seeds(state), episode_records(records)

@@ -1,0 +1,3 @@
+from experiments.sweep.cli import main
+
+raise SystemExit(main())

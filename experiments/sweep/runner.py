@@ -1,0 +1,123 @@
+"""One run of a grid, resumable: train it call by call into its run folder (a checkpoint
+after each call), then evaluate its snapshots and write its summary."""
+
+from __future__ import annotations
+
+import os
+import socket
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+import dsmc
+from dsmc.esr import CallResult, DivergenceError, Run, watch_divergence
+from experiments.evaluate import final_evaluation
+from experiments.sweep.budget import physical_memory
+from experiments.sweep.errors import SweepError
+from experiments.sweep.folder import RunFolder
+from experiments.sweep.presets import Job, config_changes, job_record
+from experiments.sweep.progress import Progress
+
+
+def prepare(folder: RunFolder, job: Job) -> None:
+    """The folder holds this job's run or none: a diverged run of another configuration
+    starts afresh; any other changed configuration is refused, naming what changed."""
+    wanted, stored = job_record(job), folder.stored_config()
+    if stored is not None:
+        changes = config_changes(stored, wanted)
+        if changes and folder.diverged:  # the diverged run is of no use: start afresh
+            folder.discard()
+        elif changes == [f"track_sha1: {stored.get('track_sha1')!r} -> {wanted['track_sha1']!r}"]:
+            raise SweepError(
+                f"the track {job.config.map!r} changed since the run in {folder.path} started (content "
+                f"{stored.get('track_sha1')} -> {wanted['track_sha1']}); restore it, or use another --out"
+            )
+        elif changes:
+            raise SweepError(
+                f"{folder.path} holds a run of a different configuration ({'; '.join(changes)}); "
+                f"run again with --restart-run {folder.slug} to discard it, or use another --out"
+            )
+    folder.write_config(wanted)
+
+
+def call_note(result: CallResult) -> str:
+    """The progress line's note of one call: useful fraction, E(J_O) and psi, the pseudo
+    frontier, loss and max |Q|."""
+    records, note = result.records, f"useful {result.useful_fraction:.2f}"
+    if "e_orig" in records and np.isfinite(records["psi"][-1]).all():
+        note += f" E(J_O) {records['e_orig'][-1].mean():.3f} psi {records['psi'][-1].mean():.2f}"
+    frontier = result.selections.get("frontier_pseudo")  # [selections, S, 3]
+    if frontier is not None and len(frontier) and np.isfinite(frontier[-1]).any():
+        low, p10, median = np.nanmin(frontier[-1], 0)  # min / 10th pct / median
+        note += f" pseudo frontier {low:.0f}/{p10:.0f}/{median:.0f}"
+    return note + f" loss {records['loss'].mean():.3g} max|Q| {records['q_abs_max'].max():.3g}"
+
+
+def run_job(job: Job, out: Path, final_eval: str = "exact", label: str = "") -> dict:
+    """Train, evaluate and summarise one job into ``out`` / its slug; a finished run's
+    summary is returned as it is."""
+    folder = RunFolder(out, job.slug)
+    if (summary := folder.summary()) is not None:
+        return summary
+    folder.path.mkdir(parents=True, exist_ok=True)
+    prepare(folder, job)
+    run = Run(job.config)
+    plan = run.plan()
+    state = run.init(jax.random.key(0))
+    marked: dict[int, int] = {}
+    loaded = folder.load_checkpoint(run.all_seeds(state))
+    if loaded is not None:
+        ckpt, marked = loaded
+        state = run.resume(ckpt)
+        folder.check_calls(state.emitted)
+    done = state.emitted
+    progress = Progress(folder.log, label or job.slug, job.config.episodes)
+    first = plan[done - 1].end if done else 0
+    started = time.perf_counter()
+    progress.log_line(f"training from episode {first}" if done else "training")
+    for i, result in run.calls(state):
+        try:
+            for news in watch_divergence(result.records, i, plan[i], job.config.on_divergence, marked):
+                progress.log_line(f"marked: {news}")
+        except DivergenceError as err:
+            call = plan[i]
+            folder.mark_diverged(
+                {"seed": err.seed, "call": i, "episodes": [call.start, call.end], "what": err.what}
+            )
+            progress.log_line(f"stopped: {err}")
+            raise SweepError(
+                f"run {job.slug}: {err}; calls 0-{i - 1} are kept in {folder.path}. Change the "
+                'configuration (a lower [dqn] lr, say) and run again, or set on_divergence = "mark"'
+            ) from None
+        folder.write_call(i, result)
+        folder.save_checkpoint(run.checkpoint(state), marked)
+        progress.update(plan[i].end, first, call_note(result))
+    n_snapshots = sum(call.snapshot for call in plan)
+    progress.log_line(
+        f"final evaluation ({final_eval}) of {n_snapshots} snapshots x {job.config.seeds} seeds"
+    )
+    # the optimal values need the exact state space: skipped (NaN) where it cannot fit
+    with_optimal = final_eval == "exact" or dsmc.state_space_bytes(run.env) < 0.4 * physical_memory()
+    summary = final_evaluation(
+        run, job.agent, job.map, folder, run.all_seeds(state), engine=final_eval,
+        diverged_seeds=sorted(marked), with_optimal=with_optimal, progress=progress.log_line,
+    )  # fmt: skip
+    row = summary["row"]
+    progress.log_line(f"done: initial GRP {row['initial_grp']:.3f}, global GRP {row['global_grp']:.3f}")
+    summary["train_seconds_this_process"] = time.perf_counter() - started
+    summary["process"] = process_info()
+    folder.finish(summary)
+    return summary
+
+
+def process_info() -> dict:
+    """Where a run executed: its process, host and (in a Ray worker) Ray node."""
+    info = {"pid": os.getpid(), "host": socket.gethostname()}
+    ray = sys.modules.get("ray")
+    if ray is not None and ray.is_initialized():
+        context = ray.get_runtime_context()
+        info |= {"ray_node": context.get_node_id(), "ray_worker": context.get_worker_id()}
+    return info
