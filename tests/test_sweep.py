@@ -299,7 +299,9 @@ def test_train_marks_or_stops_on_divergence():
     assert records["diverged_seeds"] == [0, 1]
     assert records["discounted_return"].shape == (2, 200)  # marked seeds train to the end
     assert not records["calls"][-1]["params_finite"].any() and records["calls"][0]["loss"].shape == (2,)
-    with pytest.raises(DivergenceError, match=r"seed 0 diverged in call 0 \(episodes 0-100\): non-finite network"):
+    with pytest.raises(
+        DivergenceError, match=r"seed 0 diverged in call 0 \(episodes 0-100\): non-finite network"
+    ):
         train(dataclasses.replace(config, on_divergence="stop"), jax.random.key(0))
     normal = dataclasses.replace(config, dqn=DQNConfig(batch_size=64), on_divergence="stop")
     _, records = train(normal, jax.random.key(0))
