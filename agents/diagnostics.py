@@ -24,3 +24,13 @@ def all_finite(tree) -> jax.Array:
     """bool: every floating leaf of ``tree`` is finite (one reduction per leaf)."""
     leaves = [jnp.isfinite(x).all() for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)]
     return jnp.all(jnp.stack(leaves)) if leaves else jnp.bool_(True)
+
+
+def diagnostics(metrics: LearnerMetrics, params) -> dict:
+    """Per-call metrics for the records: mean loss, max |Q| (max |V| for PPO), and whether
+    the network parameters ``params`` are all finite (the run's divergence check)."""
+    return {
+        "loss": metrics.loss_sum / jnp.maximum(metrics.steps, 1),
+        "q_abs_max": metrics.q_abs_max,
+        "params_finite": all_finite(params),
+    }

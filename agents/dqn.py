@@ -12,9 +12,9 @@ from flax import struct
 
 from agents import replay as rb
 from agents import sampling
-from agents.diagnostics import LearnerMetrics, all_finite
+from agents.diagnostics import LearnerMetrics, diagnostics
 from agents.loop import Transition
-from agents.networks import MLP, input_scale
+from agents.networks import MLP, check_hidden, input_scale
 from racetrack_jax import N_ACTIONS, OBS_SIZE, EnvParams, Racetrack, is_terminal, outcome_reward
 from racetrack_jax.policy import GreedyPolicy
 
@@ -36,9 +36,8 @@ class DQNConfig:
     r = 0, no bootstrap), as the thesis has it: the agent "earns a reward of 0, and the
     episode ends" (section 2.4) and Algorithm 2's target bootstraps only from non-terminal
     states. Off, it bootstraps (the state holds no time, so the cap is no state of the
-    MDP); measured on hansen-bigger, the bootstrapped cap let standing still (a self-loop
-    whose target is gamma max Q of itself) keep half of all episodes at the cap for
-    100,000 episodes, the terminal one ended that within 55,000 (docs/esr-hansen.md)."""
+    MDP), and standing still, a self-loop whose target is gamma max Q of itself, can keep
+    episodes at the cap (docs/esr-hansen.md has the measurements)."""
 
     lr: float = 8e-4
     batch_size: int = 512
@@ -56,7 +55,7 @@ class DQNConfig:
     per_alpha: float = 1.0
     per_eps: float = 1e-6
     beta_start: float = 0.4
-    scale_inputs: bool = False  # the thesis's raw features; scaling measured no better
+    scale_inputs: bool = False  # the thesis's raw features (docs/measurements.md: scaling)
 
     def __post_init__(self):
         if self.replay is not None and self.replay not in REPLAY_MODES:
@@ -72,6 +71,11 @@ class DQNConfig:
             raise ValueError("tau and gamma must lie in (0, 1]")
         if not 0 <= self.eps_end <= self.eps_start <= 1:
             raise ValueError("need 0 <= eps_end <= eps_start <= 1")
+        if not 0 < self.eps_decay <= 1:
+            raise ValueError(
+                f"eps_decay must lie in (0, 1] (epsilon shrinks per episode), got {self.eps_decay}"
+            )
+        check_hidden(self.hidden)
 
 
 @struct.dataclass
@@ -261,11 +265,4 @@ class DQN:
         return state.replace(metrics=LearnerMetrics.zero())
 
     def diagnostics(self, state: DQNState) -> dict:
-        """Per-call metrics for the records: mean loss, max |Q|, and whether the network's
-        parameters are all finite (the run's divergence check)."""
-        m = state.metrics
-        return {
-            "loss": m.loss_sum / jnp.maximum(m.steps, 1),
-            "q_abs_max": m.q_abs_max,
-            "params_finite": all_finite(state.params),
-        }
+        return diagnostics(state.metrics, state.params)

@@ -411,9 +411,9 @@ def advance(spec: Spec, on_boundary: Callable | None, s: LoopState, target: jax.
 def shard_seeds(tree, n_seeds: int):
     """Lay the seed axis (every leaf's leading axis) over all local devices when they
     divide it, so that jitted calls run the seeds in parallel (on CPU:
-    ``XLA_FLAGS=--xla_force_host_platform_device_count=N``). Otherwise as is. On a 2-core
-    CPU this measured slower than one device (the seeds synchronise at every environment
-    step), so it is opt-in; it is meant for several accelerators."""
+    ``XLA_FLAGS=--xla_force_host_platform_device_count=N``). Otherwise as is. Opt-in: the
+    seeds synchronise at every environment step, which a 2-core CPU pays for
+    (docs/measurements.md); it is meant for several accelerators."""
     devices = jax.local_devices()
     if len(devices) < 2 or n_seeds % len(devices):
         return tree

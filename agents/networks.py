@@ -44,3 +44,10 @@ def input_scale(env: Racetrack) -> tuple[float, ...]:
             + [1 / height, 1 / width, 1 / (height + width)]
         )
     )
+
+
+def check_hidden(hidden) -> None:
+    """Raise ValueError unless ``hidden`` is a non-empty sequence of positive layer sizes."""
+    sizes = tuple(hidden) if isinstance(hidden, tuple | list) else None
+    if not sizes or not all(isinstance(n, int) and not isinstance(n, bool) and n > 0 for n in sizes):
+        raise ValueError(f"hidden must be a non-empty list of positive layer sizes, got {hidden!r}")

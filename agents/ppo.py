@@ -12,9 +12,9 @@ import optax
 from flax import struct
 
 from agents import sampling
-from agents.diagnostics import LearnerMetrics, all_finite
+from agents.diagnostics import LearnerMetrics, diagnostics
 from agents.loop import Transition
-from agents.networks import MLP, input_scale
+from agents.networks import MLP, check_hidden, input_scale
 from racetrack_jax import N_ACTIONS, OBS_SIZE, RUNNING, EnvParams, Racetrack, is_terminal, outcome_reward
 from racetrack_jax.policy import GreedyPolicy
 
@@ -44,6 +44,7 @@ class PPOConfig:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if not 0 <= self.gae_lambda <= 1 or not 0 < self.gamma <= 1 or self.entropy < 0:
             raise ValueError("need gae_lambda in [0, 1], gamma in (0, 1] and entropy >= 0")
+        check_hidden(self.hidden)
 
 
 @struct.dataclass
@@ -203,11 +204,5 @@ class PPO:
         return state.replace(metrics=LearnerMetrics.zero())
 
     def diagnostics(self, state: PPOState) -> dict:
-        """Per-call metrics: mean actor + critic loss, max |V|, finite parameters."""
-        m = state.metrics
-        params = (state.actor_params, state.critic_params)
-        return {
-            "loss": m.loss_sum / jnp.maximum(m.steps, 1),
-            "q_abs_max": m.q_abs_max,
-            "params_finite": all_finite(params),
-        }
+        """Mean actor + critic loss, max |V|, finite parameters (``agents.diagnostics``)."""
+        return diagnostics(state.metrics, (state.actor_params, state.critic_params))

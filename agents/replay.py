@@ -43,7 +43,7 @@ POS, VEL, ACTION, CODE = slice(0, 2), slice(2, 4), 4, 5  # CODE: outcome | NOISE
 ROW = 6
 
 
-FANOUT = 8  # children per node of the sum tree (8 measured fastest of 4, 8, 16, 32)
+FANOUT = 8  # children per node of the sum tree (the fastest of 4, 8, 16, 32: docs/measurements.md)
 _UPPER = np.triu(np.ones((FANOUT, FANOUT), np.float32))  # x @ _UPPER: cumulative sums of x
 
 

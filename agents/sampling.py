@@ -40,7 +40,7 @@ def below(bits: jax.Array, n: jax.Array) -> jax.Array:
     """int32 floor(bits * n / 2^32) for uint32 ``bits`` and 1 <= n < 2^31: the high word of
     a 32 x 32-bit product, in 16-bit halves. Each value in {0, ..., n - 1} gets floor or
     ceil of 2^32 / n of the bit patterns (relative bias < n / 2^32: 0.2% at 10^7); one
-    PRNG word per draw, where ``jax.random.randint`` takes two (measured ~1.6x its cost)."""
+    PRNG word per draw, where ``jax.random.randint`` takes two (docs/measurements.md)."""
     n = jnp.asarray(n).astype(jnp.uint32)
     bits_hi, bits_lo = bits >> 16, bits & 0xFFFF
     n_hi, n_lo = n >> 16, n & 0xFFFF

@@ -96,7 +96,7 @@ _BYTES_PER_DENSE = 8 + 4
 def state_space_bytes(env: Racetrack) -> int:
     """The peak memory that building ``state_space(env)`` takes (the exact engine's and the
     pseudo tables' cost on this map), without building it: the arrays' bytes times 1.5 for
-    the temporaries around them (the peak measured 1.25-1.45 times the arrays' bytes)."""
+    the temporaries around them (docs/measurements.md has the measured peak)."""
     height, width = env.track.shape
     side = 2 * env.max_speed + 1
     n_candidates = len(env.track.free_cells) * side * side

@@ -10,6 +10,7 @@ share of pseudo starts).
 
 from __future__ import annotations
 
+import argparse
 import csv
 import sys
 from pathlib import Path
@@ -166,7 +167,7 @@ def _heatmaps(out: Path, row, folder: Path) -> list[str]:
             f"{_run_folder(out, row).path} has no best.npz: its final evaluation did not finish"
         )
     names = []
-    base = f"{row['agent']}_{row['map']}".replace(" ", "_").replace("=", "")
+    base = f"{row['agent']}_{Path(row['map']).stem}".replace(" ", "_").replace("=", "")
     for key, title, label in (
         ("global_grp", "global GRP", "GRP"),
         ("global_return", "global return", "return"),
@@ -253,7 +254,7 @@ def build_report(out: Path) -> Path:
         cells = [
             r.get(c, "")
             if c in ("agent", "map", "best_seed", "best_episode", "diverged_seeds")
-            else f"{float(r[c]):.3f}"
+            else f"{float(r.get(c, 'nan')):.3f}"
             for c in columns
         ]
         lines.append("| " + " | ".join(cells) + " |")
@@ -299,12 +300,13 @@ def build_report(out: Path) -> Path:
 
 
 def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if len(argv) != 1:
-        print("usage: python -m experiments.report DIR", file=sys.stderr)
-        return 2
+    parser = argparse.ArgumentParser(
+        prog="python -m experiments.report", description=__doc__.split("\n\n")[0]
+    )
+    parser.add_argument("out", type=Path, metavar="DIR", help="a sweep's results folder (with results.csv)")
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     try:
-        print(build_report(Path(argv[0])))
+        print(build_report(args.out))
     except ReportError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -82,6 +82,16 @@ class EnvParams:
     def __post_init__(self):
         if self.collision not in COLLISION_RULES:
             raise ValueError(f"collision must be one of {COLLISION_RULES}, got {self.collision!r}")
+        if not 0 < self.discount <= 1:
+            raise ValueError(f"discount must lie in (0, 1], got {self.discount}")
+        # concrete values are checked here; traced ones (vmapped over runs) are the caller's
+        for name, low, high in (("noise_prob", 0.0, 1.0), ("max_steps", 1, None)):
+            value = getattr(self, name)
+            if not isinstance(value, int | float | np.number) or isinstance(value, bool):
+                continue  # traced, batched or a placeholder of a tree transformation
+            if not (low <= value and (high is None or value <= high)):
+                bound = f"[{low}, {high}]" if high is not None else f">= {low}"
+                raise ValueError(f"EnvParams.{name} must be {bound}, got {value}")
 
 
 @struct.dataclass
@@ -135,7 +145,9 @@ class Racetrack:
     def num_actions(self) -> int:
         return N_ACTIONS
 
+    @property
     def default_params(self) -> EnvParams:
+        """The task's default parameters (a property, as in gymnax)."""
         return EnvParams()
 
     # --- observations -----------------------------------------------------------------
@@ -222,6 +234,30 @@ class Racetrack:
             )
 
     # --- step -------------------------------------------------------------------------
+    @staticmethod
+    def check_actions(action) -> None:
+        """Raise ValueError for concrete actions that are not integers in 0..8 (traced ones
+        pass: see ``assert_actions``)."""
+        if isinstance(action, jax.core.Tracer):
+            return
+        values = np.asarray(action)
+        if not np.issubdtype(values.dtype, np.integer):
+            raise ValueError(
+                f"actions must be integers in 0..8, got {values.dtype} {values.ravel()[:4].tolist()}"
+            )
+        if values.size and (values.min() < 0 or values.max() >= N_ACTIONS):
+            bad = values[(values < 0) | (values >= N_ACTIONS)].ravel()[0]
+            raise ValueError(f"actions must be integers in 0..8, got {bad}")
+
+    @staticmethod
+    def assert_actions(action) -> None:
+        """The checked mode for traced actions: inside a function transformed by
+        ``jax.experimental.checkify.checkify``, an action outside 0..8 becomes a checkify
+        error instead of acting as the nearest valid one."""
+        from jax.experimental import checkify
+
+        checkify.check(jnp.all((action >= 0) & (action < N_ACTIONS)), "actions must lie in 0..8")
+
     def next_state(self, pos, vel, action, noisy) -> tuple[jax.Array, jax.Array]:
         """(pos, vel) after ``action`` (the no-op where ``noisy``), before the outcome is
         decided: vel + acceleration, pos + the new vel. Replay rebuilds next states by it."""
@@ -299,7 +335,12 @@ class Racetrack:
         self, state: EnvState, action: jax.Array, noisy: jax.Array, params: EnvParams
     ) -> tuple[jax.Array, EnvState, jax.Array, jax.Array, dict[str, jax.Array]]:
         """``step`` with the noise event given: for exact analysis, and for batches that draw
-        all their noise in one call (``sample_noise`` with a shape) instead of a key each."""
+        all their noise in one call (``sample_noise`` with a shape) instead of a key each.
+
+        ``action``: integers in 0..8. Concrete actions are checked (ValueError); traced ones
+        cannot be, and an out-of-range one would act as the nearest valid action (JAX clamps
+        the gather): ``check_actions`` inside ``jax.experimental.checkify`` checks them there."""
+        self.check_actions(action)
         pos, vel = self.next_state(state.pos, state.vel, action, noisy)
         outcome = self.move_outcome(state.pos, vel, params)
         t = state.t + 1

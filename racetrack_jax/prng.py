@@ -3,7 +3,7 @@ by round, bit for bit the same values: ``bits``, ``uniform``, ``fold_in``.
 
 Why: on CPU, JAX lowers each threefry call to a rolled loop of about 25 small kernels;
 written out elementwise, XLA fuses the cipher into the kernels that read its output (on an
-accelerator too). One SMC stage on maze (30 states x 738 runs) measured 14.1 -> 11.9 ms. The equality with
+accelerator too; docs/measurements.md has the timing). The equality with
 ``jax.random`` holds under its default ``jax_threefry_partitionable = True``
 (tests/test_env.py checks it).
 """

@@ -10,6 +10,7 @@ Coordinates are (row, col), as in racetrackgym.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import hashlib
 import importlib.metadata
 from functools import cached_property
@@ -153,15 +154,19 @@ def shipped_maps() -> dict[str, Path]:
 def resolve_track_path(name_or_path: str | Path) -> Path:
     """A path to an existing file, or a racetrackgym map name (``maze``, ``river-deadend``...)."""
     path = Path(name_or_path)
-    if path.suffix == ".track" or path.exists() or len(path.parts) > 1:
-        if not path.is_file():
-            raise TrackError(f"{path}: no such track file")
-        return path
+    if not str(name_or_path).strip():
+        raise TrackError("a map name is empty")
     maps = shipped_maps()
-    name = path.name
-    if name not in maps:
-        raise TrackError(f"unknown map {name!r}; racetrackgym ships: {', '.join(sorted(maps))}")
-    return maps[name]
+    # a file wins only where the name is a path or a file: a folder named like a map does not hide it
+    if path.suffix == ".track" or path.is_file() or len(path.parts) > 1 or path.name not in maps:
+        if path.is_file():
+            return path
+        if path.suffix == ".track" or len(path.parts) > 1:
+            raise TrackError(f"{path}: no such track file")
+        near = difflib.get_close_matches(path.name, maps, n=3)
+        hint = f"did you mean {', '.join(map(repr, near))}? " if near else ""
+        raise TrackError(f"unknown map {path.name!r}; {hint}racetrackgym ships: {', '.join(sorted(maps))}")
+    return maps[path.name]
 
 
 def load_track(name_or_path: str | Path, *, surround_with_walls: bool = False) -> Track:

@@ -123,8 +123,8 @@ def test_a_seed_does_not_depend_on_the_seeds_beside_it(method):
 @pytest.mark.parametrize("prop", ["grp", "return"])
 def test_statistical_and_exact_engines_agree(prop):
     run = _run(method="eid", prop=prop, L=100)
-    lstate = jax.tree.map(lambda x: x[0], run.init(jax.random.key(1)).loop.learner)
-    policy = run.learner.policy(lstate)
+    learner_state = jax.tree.map(lambda x: x[0], run.init(jax.random.key(1)).loop.learner)
+    policy = run.learner.policy(learner_state)
     states = jnp.arange(0, run.space.size, max(1, run.space.size // 40))
     exact = Evaluator(
         run.env, run.env_params, run.space, dataclasses.replace(run.config.stage, evaluation="exact")
@@ -147,8 +147,8 @@ def test_statistical_engine_runs_the_network_policy_from_its_table():
     (one action changed anywhere the runs go would move a state's mean return by far more
     than the tolerance)."""
     run = _run(method="eid", prop="return", eps=12.0, L=100, evaluation="smc")
-    lstate = jax.tree.map(lambda x: x[0], run.init(jax.random.key(1)).loop.learner)
-    policy = run.learner.policy(lstate)
+    learner_state = jax.tree.map(lambda x: x[0], run.init(jax.random.key(1)).loop.learner)
+    policy = run.learner.policy(learner_state)
     states = jnp.arange(0, run.space.size, max(1, run.space.size // 40))
     evaluator = Evaluator(run.env, run.env_params, run.space, run.config.stage)
     from_table = np.asarray(jax.jit(evaluator.__call__)(policy, states, jax.random.key(0)))

@@ -71,10 +71,10 @@ def test_impossible_configs_are_rejected(kwargs, message):
 def test_defaults_follow_appendix_a():
     g = StageConfig(method="eidp", strategy="crash", limit="max")
     r = StageConfig(method="eidp", prop="return", strategy="crash", limit="max")
-    assert (g.W, g.interval, g.U, g.error, g.kappa, g.eps_p, g.crash_n, g.psi_floor("dqn"), g.psi_max) == (
+    assert (g.W, g.block, g.U, g.error, g.kappa, g.eps_p, g.crash_n, g.psi_floor("dqn"), g.psi_max) == (
         10_000, 100, 10_000, 0.05, 0.05, 0.2, 5, 0.2, 0.2,
     )  # fmt: skip
-    assert (r.interval, r.error) == (500, 4.0)
+    assert (r.block, r.error) == (500, 4.0)
     assert StageConfig(method="eidp", strategy="value", limit="single").psi_floor("ppo") == 0.4
     assert g.pseudo_capacity(606) == 151
 

@@ -67,9 +67,7 @@ def test_presets_expand_to_the_thesis_grids():
     }
     r = build_jobs(load_preset("thesis-r"))
     staged = [j for j in r if j.config.stage.staged]
-    assert {j.config.stage.interval for j in staged} == {500} and {j.config.stage.error for j in staged} == {
-        4.0
-    }
+    assert {j.config.stage.block for j in staged} == {500} and {j.config.stage.error for j in staged} == {4.0}
     ppo = build_jobs(load_preset("thesis-ppo"))
     assert len(ppo) == 3 * (4 + 64) and {j.config.stage.psi_floor(j.config.learner) for j in ppo} == {0.4}
     es = build_jobs(load_preset("es"))
@@ -107,7 +105,8 @@ def test_a_grid_that_cannot_fit_in_memory_is_refused_before_it_starts(tmp_path):
     result = _main("--preset", str(preset), "--out", str(tmp_path / "o"))
     assert result.returncode == 2, result.stderr[-2000:]
     assert re.search(
-        r"error: run DQN__barto-small__0.1 needs [\d.]+ GiB of replay memory \(4000 seeds", result.stderr
+        r"error: run DQN__barto-small__0.1 needs [\d.]+ GiB of replay memory and records \(4000 seeds",
+        result.stderr,
     )
     assert not (tmp_path / "o" / "results.csv").exists() and not list((tmp_path / "o").glob("*/config.json"))
 
@@ -527,3 +526,23 @@ def test_every_method_is_judged_on_the_same_snapshots():
         plan = Run(config).plan()
         assert len(plan) == calls
         assert [call.end for call in plan if call.snapshot] == [300, 600, 900, 1000]
+
+
+def test_config_changes_name_each_setting_and_ignore_what_a_run_does_not_read():
+    from experiments.sweep.presets import config_changes, job_record
+
+    dqn, eidp = build_jobs(load_preset(str(TINY)))[:2]
+    record = job_record(eidp)
+    changed = json.loads(json.dumps(record))
+    changed["stage"]["U"], changed["dqn"]["lr"] = 400, 1e-3
+    assert config_changes(record, changed) == ["dqn.lr: 0.0008 -> 0.001", "stage.U: 200 -> 400"]
+    # a record written before a setting existed holds its default then
+    older = json.loads(json.dumps(record))
+    del older["ppo"]["cap_terminal"], older["stage"]["candidates"]
+    assert config_changes(older, record) == []
+    # a plain DQN run does not read the stage schedule, nor PPO's section
+    plain, other = job_record(dqn), job_record(dqn)
+    other["stage"]["eidp_share"], other["ppo"]["entropy"] = "joint", 0.5
+    assert config_changes(plain, other) == []
+    other["stage"]["prop"] = "return"  # the final evaluation's metric
+    assert config_changes(plain, other) == ["stage.prop: 'grp' -> 'return'"]

@@ -3,7 +3,7 @@ stage rules and evaluation engine (``stages``), pseudo initial states (``pseudo`
 run's configuration (``config``), the ESR state and its stage hooks (``hooks``), and the
 run driver with ``train`` (``driver``)."""
 
-from dsmc.esr.config import RunConfig, replay_memory
+from dsmc.esr.config import RunConfig, records_memory, replay_memory
 from dsmc.esr.driver import (
     Call,
     CallResult,
@@ -29,6 +29,7 @@ __all__ = [
     "RunState",
     "StageConfig",
     "diverged",
+    "records_memory",
     "replay_memory",
     "seed_policy",
     "start_grp_curves",

@@ -66,11 +66,17 @@ class RunConfig:
             )
         if self.stage.psi_floor(self.learner) > 1 - stage.psi_max:
             raise ValueError(f"psi_min ({stage.psi_floor(self.learner)}) must be at most 1 - psi_max")
-        block = stage.interval
+        block = stage.block
         if self.episodes % block:
             raise ValueError(f"episodes ({self.episodes}) must be a multiple of L ({block})")
         if self.snapshot_every % block:
             raise ValueError(f"snapshot_every ({self.snapshot_every}) must be a multiple of L ({block})")
+        if stage.staged and stage.W >= self.episodes:
+            raise ValueError(
+                f"method {stage.method!r} would never run a stage: its first comes after W = {stage.W} "
+                f"episodes (then every L = {block}{f', U = {stage.U}' if stage.restarts else ''}), and the run "
+                f"has {self.episodes}; train for more episodes or set a smaller W"
+            )
 
     @property
     def env_params(self) -> EnvParams:
@@ -96,3 +102,9 @@ def replay_memory(config: RunConfig) -> float:
         return 0.0
     env = Racetrack(load_track(config.map))
     return config.seeds * DQN(env, config.env_params, config.dqn_config, config.episodes).replay_bytes
+
+
+def records_memory(config: RunConfig) -> float:
+    """Bytes of a run's per-episode records (every seed): 4 records of 4 bytes per episode
+    on the device, and as much again on the host while a call's results are copied out."""
+    return 2 * 16.0 * config.episodes * config.seeds

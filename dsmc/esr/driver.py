@@ -158,7 +158,7 @@ class Run:
         track = self.env.track
         self.original_pos = track.free_cells if cfg.random_start else track.start_cells
         self.n_orig = len(self.original_pos)
-        self.block = cfg.stage.interval
+        self.block = cfg.stage.block
         self.restarts = self.staged and cfg.stage.restarts
         self.spec = loop.Spec(
             env=self.env,

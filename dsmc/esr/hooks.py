@@ -91,7 +91,7 @@ class ESRHooks:
         stage, track = config.stage, env.track
         self.original_pos = track.free_cells if config.random_start else track.start_cells
         self.n_orig = len(self.original_pos)
-        self.block = stage.interval  # L
+        self.block = stage.block  # L
         self.budget = stage.pseudo_capacity(len(track.free_cells)) if stage.restarts else 0  # B
         self.n_cells = track.grid.size
         self.goal_distance = track.goal_distance.ravel()
@@ -102,6 +102,11 @@ class ESRHooks:
         self.orig_index = self.space.index(
             jnp.asarray(self.original_pos), jnp.zeros_like(jnp.asarray(self.original_pos))
         )
+        if self.budget > self.space.size:
+            raise ValueError(
+                f"B = {self.budget} pseudo initial states exceed the {self.space.size} states of track "
+                f"{track.name!r}; set [stage] B to at most that"
+            )
         self.evaluator = Evaluator(env, env_params, self.space, stage)
         self.pseudo = None
         if stage.restarts:

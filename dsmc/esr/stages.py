@@ -101,16 +101,20 @@ class StageConfig:
         for name in ("W", "U"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be non-negative")
-        if self.interval < 1 or self.U % self.interval or self.W % self.interval:
-            raise ValueError(
-                f"W ({self.W}) and U ({self.U}) must be multiples of L ({self.interval}), L >= 1"
-            )
-        if self.restarts and self.U < self.interval:
+        if self.block < 1 or self.U % self.block or self.W % self.block:
+            raise ValueError(f"W ({self.W}) and U ({self.U}) must be multiples of L ({self.block}), L >= 1")
+        if self.restarts and self.U < self.block:
             raise ValueError("U must be at least L")
         if self.crash_n < 1 or self.eps_p < 0 or self.alpha <= 0:
             raise ValueError("need crash_n >= 1, eps_p >= 0 and alpha > 0")
         if not 0 < self.kappa < 1 or self.error <= 0:
             raise ValueError("need eps > 0 and kappa in (0, 1)")
+        reward_range = 1.0 if self.prop == "grp" else 120.0  # goal - crash reward (section 2.4)
+        if sample_size(self.error, self.kappa, reward_range) > 2**31 - 1:
+            raise ValueError(
+                f"eps = {self.error} and kappa = {self.kappa} need {sample_size(self.error, self.kappa, reward_range):.3g} "
+                "runs per state, more than an int32 counts: use a larger eps"
+            )
 
     @property
     def restarts(self) -> bool:
@@ -121,8 +125,9 @@ class StageConfig:
         return self.method != "none"
 
     @property
-    def interval(self) -> int:
-        """L: episodes between evaluations of the original regions."""
+    def block(self) -> int:
+        """L: episodes per block, between evaluations of the original regions (the loop's
+        boundaries, ``agents.loop.Spec.block``)."""
         return self.L if self.L is not None else (100 if self.prop == "grp" else 500)
 
     @property

@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 from experiments.bench import env, esr, evaluation, harness, replay, train
+from racetrack_jax import TrackError, load_track, shipped_maps
 
 MEASUREMENTS = {"env": env, "dsmc": evaluation, "train": train, "replay": replay, "esr": esr}
 
@@ -41,6 +42,12 @@ def parse_args(argv):
         parser.error("--w must be non-negative")
     if not 0.0 <= args.noise <= 1.0:
         parser.error("--noise must lie in [0, 1]")
+    if args.map not in shipped_maps():  # the references (racetrackgym) load maps by name
+        try:
+            load_track(args.map)
+            parser.error(f"--map {args.map}: the benchmarks take a racetrackgym map name, not a file")
+        except TrackError as err:
+            parser.error(f"--map: {err}")
     if args.name == "esr" and (args.episodes % 100 or args.w % 100 or args.u % 100):
         parser.error("--episodes, --w and --u must be multiples of 100 (L = 100)")
     if args.name == "replay" and not 10 <= args.log_capacity <= 26:

@@ -27,7 +27,7 @@ def estimate(jobs: list[Job]) -> list[tuple[float, float]]:
         cfg = job.config
         key = (cfg.learner, cfg.stage.method, cfg.stage.evaluation, cfg.map, cfg.seeds)
         if key not in measured:
-            block = cfg.stage.interval
+            block = cfg.stage.block
             stage = dataclasses.replace(cfg.stage, W=block, U=block)
             probe = Run(dataclasses.replace(cfg, episodes=2 * block, stage=stage, snapshot_every=block))
             for _ in range(2):  # the second pass runs compiled code
@@ -58,17 +58,17 @@ def space_memory(job: Job, final_eval: str) -> float:
 
 def check_memory(jobs: list[Job], replay: list[float], space: list[float]) -> None:
     """Refuse, before the first episode, a grid with a run that cannot fit this machine's
-    memory: its replay buffers, at a checkpoint a host copy of their filled part (twice the
-    replay), and the exact state space must fit in 80% of it. Runs run one at a time (per
+    memory: its replay buffers and per-episode records (``replay``), at a checkpoint a host
+    copy of them (twice that), and the exact state space must fit in 80% of it. Runs run one at a time (per
     process), so the largest run counts."""
     limit = 0.8 * physical_memory()
     for job, need, states in zip(jobs, replay, space, strict=True):
         if 2 * need + states > limit:
-            fix = "set a smaller [dqn] capacity (a FIFO ring) or fewer seeds"
+            fix = "set a smaller [dqn] capacity (a FIFO ring), fewer episodes or fewer seeds"
             if states > limit / 2:
                 fix = "this map's exact state space is too large for ESR or --final-eval exact; use --final-eval smc with a plain method"
             raise SweepError(
-                f"run {job.slug} needs {need / 2**30:.1f} GiB of replay memory ({job.config.seeds} seeds; twice "
+                f"run {job.slug} needs {need / 2**30:.1f} GiB of replay memory and records ({job.config.seeds} seeds; twice "
                 f"that at a checkpoint) and {states / 2**30:.1f} GiB for the exact state space, more than this "
                 f"machine's {limit / 2**30:.1f} GiB allow: {fix}"
             )

@@ -8,7 +8,7 @@ import os
 import sys
 from pathlib import Path
 
-from dsmc.esr import replay_memory
+from dsmc.esr import records_memory, replay_memory
 from experiments import sweep as package
 from experiments.report import ReportError, build_report
 from experiments.sweep.budget import check_memory, estimate, print_estimate, space_memory
@@ -112,7 +112,7 @@ def main(argv=None) -> int:
                 dataclasses.replace(j, config=dataclasses.replace(j.config, shard_seeds=True)) for j in jobs
             ]
         grid = {"preset": args.preset, "jobs": {j.slug: job_record(j) for j in jobs}}
-        memory = [replay_memory(j.config) for j in jobs]
+        memory = [replay_memory(j.config) + records_memory(j.config) for j in jobs]
         space = [space_memory(j, args.final_eval) for j in jobs]
         check_memory(jobs, memory, space)
         if args.dry_run:

@@ -74,7 +74,7 @@ def _die_with_parent(parent: int) -> None:
 
 def default_jobs(n_runs: int) -> int:
     """Runs at once by default: one per CPU core on a CPU backend (a run keeps about one
-    core busy: 2 runs on 2 cores measured 1.3x the throughput of one), at most the number of
+    core busy; docs/measurements.md has the throughput of 2 on 2 cores), at most the number of
     runs; 1 on an accelerator, whose memory one process takes."""
     if jax.default_backend() != "cpu":
         return 1

@@ -281,16 +281,28 @@ def _flat(record: dict, prefix: str = "") -> dict:
 DEFAULTS = _flat(config_dict(RunConfig()))  # a key a stored run lacks had its default then
 
 
+def _read_by_the_run(flat: dict) -> dict:
+    """The settings a run reads: not the other learner's section, and of a plain run's
+    [stage] only ``prop`` (the final evaluation's metric)."""
+    ppo = flat.get("learner", DEFAULTS["learner"]) == "ppo"
+    plain = flat.get("stage.method", DEFAULTS["stage.method"]) == "none"
+    skip = lambda key: (
+        key.startswith("dqn." if ppo else "ppo.")
+        or (plain and key.startswith("stage.") and key != "stage.prop")
+    )
+    return {k: v for k, v in flat.items() if not skip(k)}
+
+
 def config_changes(stored: dict, wanted: dict, ignore: tuple[str, ...] = ()) -> list[str]:
-    """The settings in which a stored run's record differs from the wanted one, as
-    "key: old -> new"; a key the stored record lacks (written before the key existed)
-    counts as its default."""
+    """The settings a run reads in which a stored run's record differs from the wanted
+    one, as "key: old -> new"; a key the stored record lacks (written before the key
+    existed) counts as its default."""
     old, new = _flat(stored), _flat(wanted)
+    keys = set(old) | set(new)
+    old = _read_by_the_run({k: old.get(k, DEFAULTS.get(k)) for k in keys})
+    new = _read_by_the_run({k: new.get(k, DEFAULTS.get(k)) for k in keys})
     changes = []
     for key in sorted(set(old) | set(new)):
-        if key in ignore:
-            continue
-        before, after = old.get(key, DEFAULTS.get(key)), new.get(key, DEFAULTS.get(key))
-        if before != after:
-            changes.append(f"{key}: {before!r} -> {after!r}")
+        if key not in ignore and old.get(key) != new.get(key):
+            changes.append(f"{key}: {old.get(key)!r} -> {new.get(key)!r}")
     return changes

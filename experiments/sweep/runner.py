@@ -61,10 +61,19 @@ def run_job(job: Job, out: Path, final_eval: str = "exact", label: str = "") -> 
     summary is returned as it is."""
     folder = RunFolder(out, job.slug)
     if (summary := folder.summary()) is not None:
+        if summary["row"].get("final_eval", final_eval) != final_eval:
+            print(
+                f"note: {job.slug} was finished with --final-eval {summary['row']['final_eval']}, and its row "
+                f"keeps that; --restart-run {job.slug} trains and evaluates it afresh",
+                file=sys.stderr,
+            )
         return summary
+    try:  # settings that need the track (B against its states, say) fail before any file is written
+        run = Run(job.config)
+    except ValueError as err:
+        raise SweepError(f"run {job.slug}: {err}") from None
     folder.path.mkdir(parents=True, exist_ok=True)
     prepare(folder, job)
-    run = Run(job.config)
     plan = run.plan()
     state = run.init(jax.random.key(0))
     marked: dict[int, int] = {}

@@ -1,0 +1,67 @@
+"""Gather the small results of finished runs into one results folder that can be kept in
+the repository (no call files, no checkpoints):
+
+    python -m experiments.sweep.collect SRC [SRC ...] --into results/reproduction
+
+Each finished run under a SRC folder (a sweep's ``--out``) is copied with its config,
+summary, curves, best-agent heatmaps and log, under its current folder name; the grids of
+the sources' sweep.json are merged and results.csv is written for all of them. Then
+``python -m experiments.report DIR`` rebuilds the figures and the report from DIR alone,
+and ``python -m experiments.sweep --preset P --out DIR`` runs what of P is not there yet.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+from pathlib import Path
+
+from experiments.sweep.errors import SweepError
+from experiments.sweep.folder import SweepFolder, read_json, run_slug
+
+KEPT = ("config.json", "summary.json", "curves.npz", "best.npz", "log.txt")
+
+
+def collect(sources: list[Path], into: Path) -> list[str]:
+    """Copy every finished run of ``sources`` into ``into``; returns their folder names."""
+    target = SweepFolder(into)
+    into.mkdir(parents=True, exist_ok=True)
+    grid = target.read_grid() or {"preset": "collected", "jobs": {}}
+    copied = []
+    for source in sources:
+        if not source.is_dir():
+            raise SweepError(f"{source}: no such results folder")
+        for summary_path in sorted(source.glob("*/summary.json")):
+            run = summary_path.parent
+            config = read_json(run / "config.json", "that run cannot be collected")
+            row = read_json(summary_path, "that run cannot be collected")["row"]
+            slug = run_slug(row["agent"], row["map"], float(row["noise"]))
+            (into / slug).mkdir(exist_ok=True)
+            for name in KEPT:
+                if (run / name).exists():
+                    shutil.copyfile(run / name, into / slug / name)
+            grid["jobs"][slug] = config
+            copied.append(slug)
+    target.write_grid(grid)
+    target.write_table(target.rows(list(grid["jobs"])))
+    return copied
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m experiments.sweep.collect", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    parser.add_argument("sources", nargs="+", type=Path, help="results folders of sweeps")
+    parser.add_argument("--into", type=Path, required=True, help="the folder to keep")
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        copied = collect(args.sources, args.into)
+    except SweepError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(f"{len(copied)} runs in {args.into}: {', '.join(copied)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,152 @@
+"""Bad input gets one clear message: a ValueError naming the value in the library, an
+``error:`` line and exit 2 on the command line; never a silently wrong result."""
+
+import contextlib
+import io
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import pytest
+from jax.experimental import checkify
+
+from agents.dqn import DQNConfig
+from agents.ppo import PPOConfig
+from dsmc.esr import Run, RunConfig, StageConfig
+from experiments.sweep import cli
+from experiments.sweep.errors import SweepError
+from experiments.sweep.presets import build_jobs, load_preset
+from racetrack_jax import EnvParams, Racetrack, TrackError, load_track
+
+TINY = Path(__file__).parent / "data" / "tiny.toml"
+
+
+def _cli(module_main, *args) -> tuple[int, str]:
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        try:
+            code = module_main(list(args))
+        except SystemExit as exit_:
+            code = exit_.code
+    return code, err.getvalue()
+
+
+@pytest.mark.parametrize(
+    "kwargs", [dict(noise_prob=1.5), dict(noise_prob=-0.1), dict(max_steps=0), dict(discount=1.5)]
+)
+def test_env_params_out_of_range_are_refused(kwargs):
+    with pytest.raises(ValueError, match=next(iter(kwargs))):
+        EnvParams(**kwargs)
+
+
+@pytest.mark.parametrize("action", [9, 100, -1, 2.5, jnp.array([1.0, 2.0])])
+def test_a_concrete_action_outside_0_to_8_is_refused(action):
+    env = Racetrack(load_track("barto-small"))
+    _, state = env.reset(jax.random.key(0), env.default_params)
+    with pytest.raises(ValueError, match="actions must be integers in 0..8"):
+        env.step(jax.random.key(1), state, action, env.default_params)
+
+
+def test_traced_actions_are_checked_under_checkify():
+    env = Racetrack(load_track("barto-small"))
+    params = env.default_params
+    _, state = env.reset(jax.random.key(0), params)
+
+    def step(action):
+        env.assert_actions(action)
+        return env.step(jax.random.key(1), state, action, params)[2]
+
+    checked = checkify.checkify(jax.jit(step))
+    assert checked(jnp.int32(42))[0].get() is not None  # caught, not clamped silently
+    assert checked(jnp.int32(4))[0].get() is None
+
+
+@pytest.mark.parametrize(
+    "make, message",
+    [
+        (lambda: DQNConfig(eps_decay=1.005), "eps_decay must lie in"),
+        (lambda: DQNConfig(eps_decay=0.0), "eps_decay must lie in"),
+        (lambda: DQNConfig(hidden=(0,)), "positive layer sizes"),
+        (lambda: DQNConfig(hidden=(-5,)), "positive layer sizes"),
+        (lambda: PPOConfig(hidden=()), "positive layer sizes"),
+        (lambda: StageConfig(method="eid", eps=1e-5), "more than an int32"),
+        (
+            lambda: RunConfig(
+                episodes=5000, stage=StageConfig(method="eidp", strategy="random", limit="single")
+            ),
+            "would never run a stage: its first comes after W = 10000",
+        ),
+    ],
+)
+def test_configs_check_their_ranges_at_construction(make, message):
+    with pytest.raises(ValueError, match=message):
+        make()
+
+
+def test_a_pseudo_budget_larger_than_the_state_space_is_refused_before_training():
+    stage = StageConfig(method="eidp", strategy="random", limit="single", W=100, U=100, B=10**7)
+    with pytest.raises(ValueError, match="B = 10000000 pseudo initial states exceed the"):
+        Run(RunConfig(map="barto-small", episodes=200, seeds=1, snapshot_every=100, stage=stage))
+
+
+def test_track_names_are_resolved_as_a_user_means_them(tmp_path, monkeypatch):
+    with pytest.raises(TrackError, match="unknown map 'maze-smal'; did you mean 'maze-small'"):
+        load_track("maze-smal")
+    with pytest.raises(TrackError, match="a map name is empty"):
+        load_track("")
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "maze").mkdir()  # a folder named like a shipped map does not hide it
+    assert load_track("maze").shape == (29, 30)
+
+
+@pytest.mark.parametrize(
+    "maps, message",
+    [
+        (["maze-small,,"], "a map name is empty"),
+        ([","], "a map name is empty"),
+        ([":0.2"], "a map name is empty"),
+        (["maze-small:0.1,maze-small:0.1"], "names maze-small:0.1 twice"),
+        (["maze-small,maze-small"], "twice"),
+        (["maze-small:1.5"], "noise 1.5 is not in [0, 1]"),
+        (["maze-smal"], "did you mean 'maze-small'"),
+    ],
+)
+def test_bad_map_entries_are_named(maps, message):
+    with pytest.raises(SweepError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        build_jobs(load_preset(str(TINY)), maps[0].split(","))
+
+
+def test_one_map_at_two_noises_gets_two_folders():
+    jobs = build_jobs(load_preset(str(TINY)), ["maze-small:0.1", "maze-small:0.5"])
+    assert len(jobs) == 4 and len({j.slug for j in jobs}) == 4
+    assert {j.config.noise for j in jobs} == {0.1, 0.5}
+
+
+def test_sweep_command_line_errors_are_one_line(tmp_path):
+    code, err = _cli(
+        cli.main, "--preset", str(TINY), "--address", "1.2.3.4:6379", "--out", str(tmp_path / "o")
+    )
+    assert code == 2 and "--address is the Ray cluster's address: use it with --executor ray" in err
+    code, err = _cli(cli.main, "--preset", str(TINY), "--episodes", "50", "--out", str(tmp_path / "o"))
+    assert code == 2 and "error:" in err and "Traceback" not in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_report_and_bench_explain_themselves(tmp_path):
+    from experiments import report
+    from experiments.bench.__main__ import main as bench_main
+    from experiments.sweep.folder import write_table
+
+    code, _ = _cli(report.main, "--help")
+    assert code == 0
+    row = {
+        "agent": "DQN", "map": "barto-small", "noise": 0.1, "method": "none", "prop": "grp", "learner": "dqn",
+        "strategy": "", "limit": "", "initial_grp": 0.5, "initial_return": 1.0, "initial_var": 1.0,
+        "global_grp": 0.5, "global_return": 1.0,
+    }  # fmt: skip
+    write_table(tmp_path / "results.csv", [row])  # a table without its run folders
+    code, err = _cli(report.main, str(tmp_path))
+    assert code == 2 and "has no best.npz" in err
+    for bad, message in (("nope", "unknown map 'nope'"), (str(tmp_path / "x.track"), "no such track file")):
+        code, err = _cli(bench_main, "env", "--map", bad)
+        assert code == 2 and message in err
