@@ -123,7 +123,7 @@ def describe_best(run, tied: list[Score], engine: str, key) -> tuple[Score, np.n
     return best, g_grp, g_ret
 
 
-def results_row(agent, map_name, cfg, best: Score, g_grp, g_ret, optimal_initial, engine, n_tied, diverged_seeds, useful_fraction) -> dict:  # fmt: skip
+def results_row(agent, map_name, cfg, best: Score, g_grp, g_ret, optimal_initial, engine, n_tied, diverged_seeds, work) -> dict:  # fmt: skip
     """The results table's row of a run."""
     stage = cfg.stage
     return {
@@ -151,7 +151,8 @@ def results_row(agent, map_name, cfg, best: Score, g_grp, g_ret, optimal_initial
         "diverged_seeds": " ".join(str(s) for s in diverged_seeds),
         "collision": cfg.collision,
         "per_refresh": bool(cfg.dqn.per_refresh) if cfg.learner == "dqnpr" else "",
-        "useful_fraction": useful_fraction,
+        "useful_fraction": work[0] / max(work[1], 1),
+        "mean_episode_length": work[0] / (cfg.episodes * cfg.seeds),  # environment steps per episode
     }
 
 
@@ -198,7 +199,7 @@ def final_evaluation(
     folder.write_curves(curves)
     row = results_row(
         agent, map_name, cfg, best, g_grp, g_ret, optimal_initial, engine, len(tied), diverged_seeds,
-        useful / max(computed, 1),
+        (useful, computed),
     )  # fmt: skip
     per_seed = {}
     for r in scores:

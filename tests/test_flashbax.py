@@ -1,5 +1,8 @@
-"""flashbax's prioritised buffer, the alternative to our sum tree (``python -m
-experiments.bench replay`` times both): a new item must get the running maximum priority."""
+"""The design's evidence, not a test of this project: flashbax's prioritised buffer, the
+alternative to our sum tree (``python -m experiments.bench replay`` times both), gives a new
+item the running maximum priority, where the thesis stores each transition with a priority
+the caller computes; that is why ``agents.replay`` keeps its own tree. It checks a property
+of flashbax, and is skipped where flashbax is not installed."""
 
 import jax
 import jax.numpy as jnp

@@ -228,11 +228,16 @@ def test_dry_run_prints_the_grid_and_a_measured_estimate(tmp_path):
     lines = result.stdout.splitlines()
     assert lines[0].split()[:2] == ["agent", "map"]
     assert any(line.startswith("DQN") and "barto-small" in line for line in lines)
-    low, high = map(float, re.search(r"estimated ([\d.]+) to ([\d.]+) hours", result.stdout).groups())
-    assert lines[0].split()[-3:] == ["GiB", "hours", "(low-high)"]  # replay memory per run
+    likely, low, high = map(
+        float,
+        re.search(
+            r"estimated ([\d.]+) hours in total on this machine \(([\d.]+) to ([\d.]+)\)", result.stdout
+        ).groups(),
+    )
+    assert lines[0].split()[-5:] == ["GiB", "hours", "(likely,", "range)", "basis"]  # replay memory per run
     assert re.search(r"memory of the largest run: [\d.]+ GiB", result.stdout)
-    assert lines[0].split()[-4:-2] == ["states", "GiB"]  # the exact state space's memory
-    assert 0 <= low <= high
+    assert lines[0].split()[-6:-4] == ["states", "GiB"]  # the exact state space's memory
+    assert 0 <= low <= likely <= high
     assert not (tmp_path / "o").exists()  # a dry run writes nothing
 
 
@@ -546,3 +551,19 @@ def test_config_changes_name_each_setting_and_ignore_what_a_run_does_not_read():
     assert config_changes(plain, other) == []
     other["stage"]["prop"] = "return"  # the final evaluation's metric
     assert config_changes(plain, other) == ["stage.prop: 'grp' -> 'return'"]
+
+
+def test_the_estimate_takes_its_episode_length_from_finished_runs(tmp_path):
+    from experiments.sweep.budget import estimate
+
+    job = build_jobs(load_preset(str(TINY)), episodes=200)[0]  # DQN on barto-small, noise 0.1
+    row = {"map": "barto-small", "noise": 0.1, "learner": "dqn", "method": "none", "mean_episode_length": 20.0}
+    atomic_write_json(tmp_path / "done" / "summary.json", {"row": row})
+    uncalibrated, calibrated = estimate([job])[0], estimate([job], [tmp_path])[0]
+    assert uncalibrated.basis == "uncalibrated" and calibrated.basis == "finished runs"
+    assert uncalibrated.low <= uncalibrated.likely <= uncalibrated.high
+    assert calibrated.low < calibrated.likely < calibrated.high
+    twice = {**row, "mean_episode_length": 40.0}
+    atomic_write_json(tmp_path / "done" / "summary.json", {"row": twice})
+    longer = estimate([job], [tmp_path])[0]
+    assert longer.likely > calibrated.likely  # the steps scale with the measured length

@@ -4,8 +4,10 @@ and the measured time estimate of ``--dry-run``."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import time
+from pathlib import Path
 
 import jax
 
@@ -16,31 +18,80 @@ from experiments.sweep.presets import Job
 from racetrack_jax import Racetrack, load_track
 
 
-def estimate(jobs: list[Job]) -> list[tuple[float, float]]:
-    """(low, high) seconds per job, timed on this machine: a compiled probe of two blocks
-    (with their stages) of each distinct (learner, method, engine, map, seeds) gives the
-    seconds per environment step of all seeds; low assumes the whole run keeps the
-    measured (early, short) episode length, high assumes every episode runs to max_steps."""
-    measured = {}
-    costs = []
+@dataclasses.dataclass(frozen=True)
+class Estimate:
+    """Seconds one run takes here: ``likely`` (with a range ``low``-``high``) and where its
+    episode length came from (``basis``)."""
+
+    low: float
+    likely: float
+    high: float
+    basis: str
+
+
+CALIBRATION = Path(__file__).resolve().parents[2] / "results" / "reproduction"  # runs kept in the repository
+
+
+def finished_lengths(folders: list[Path]) -> dict[tuple, float]:
+    """Mean episode length (environment steps per episode) of finished runs in ``folders``,
+    per (map, noise, learner, method): what a run of the same kind will take."""
+    lengths: dict[tuple, list[float]] = {}
+    for folder in folders:
+        for path in sorted(folder.glob("*/summary.json")):
+            try:
+                row = json.loads(path.read_text())["row"]
+                key = (row["map"], float(row["noise"]), row["learner"], row["method"])
+                lengths.setdefault(key, []).append(float(row["mean_episode_length"]))
+            except (OSError, ValueError, KeyError):
+                continue  # an older or unreadable summary: no calibration from it
+    return {k: sum(v) / len(v) for k, v in lengths.items()}
+
+
+def _probe(cfg) -> tuple[float, float, float]:
+    """(seconds per environment step of all seeds, early episode length, seconds of one
+    exact evaluation of a snapshot) from a compiled probe of two blocks with their stages."""
+    block = cfg.stage.block
+    stage = dataclasses.replace(cfg.stage, W=block, U=block)
+    probe = Run(dataclasses.replace(cfg, episodes=2 * block, stage=stage, snapshot_every=block))
+    for _ in range(2):  # the second pass runs compiled code
+        state, started = probe.init(jax.random.key(0)), time.perf_counter()
+        results = [result for _, result in probe.calls(state)]
+        seconds = time.perf_counter() - started
+    useful = sum(r.useful_steps for r in results)
+    computed = sum(r.computed_steps for r in results)
+    policy = probe.learner.policy(jax.tree.map(lambda x: x[0], probe.all_seeds(state).learner))
+    for _ in range(2):
+        started = time.perf_counter()
+        jax.block_until_ready(dsmc.exact(probe.env, probe.env_params, policy).grp)
+        evaluation = time.perf_counter() - started
+    return seconds / (computed / cfg.seeds), useful / (cfg.seeds * 2 * block), evaluation
+
+
+def estimate(jobs: list[Job], folders: list[Path] = ()) -> list[Estimate]:
+    """Seconds per job on this machine: environment steps (episodes x episode length) x
+    the probe's seconds per step, plus the final evaluation (snapshots x seeds exact
+    evaluations). The episode length is the mean of finished runs of the same map, noise,
+    learner and method in ``folders`` (and in the repository's results/reproduction), with
+    a range of 0.67-1.5 times it; with none, the likely figure is the geometric mean of the
+    early length (low) and max_steps (high)."""
+    lengths = finished_lengths([*folders, CALIBRATION])
+    probes, out = {}, []
     for job in jobs:
         cfg = job.config
-        key = (cfg.learner, cfg.stage.method, cfg.stage.evaluation, cfg.map, cfg.seeds)
-        if key not in measured:
-            block = cfg.stage.block
-            stage = dataclasses.replace(cfg.stage, W=block, U=block)
-            probe = Run(dataclasses.replace(cfg, episodes=2 * block, stage=stage, snapshot_every=block))
-            for _ in range(2):  # the second pass runs compiled code
-                state, started = probe.init(jax.random.key(0)), time.perf_counter()
-                results_ = [result for _, result in probe.calls(state)]
-                seconds = time.perf_counter() - started
-            useful = sum(r.useful_steps for r in results_)
-            computed = sum(r.computed_steps for r in results_)
-            length = useful / (cfg.seeds * 2 * block)  # steps per episode
-            measured[key] = (seconds / (computed / cfg.seeds), length)
-        step_s, length = measured[key]
-        costs.append((cfg.episodes * length * step_s, cfg.episodes * cfg.max_steps * step_s))
-    return costs
+        key = (cfg.learner, cfg.stage.method, cfg.stage.evaluation, cfg.map, cfg.noise, cfg.seeds)
+        if key not in probes:
+            probes[key] = _probe(cfg)
+        step_s, early, evaluation = probes[key]
+        snapshots = -(-cfg.episodes // cfg.snapshot_every)
+        final = snapshots * cfg.seeds * evaluation
+        steps = lambda length, cfg=cfg, step_s=step_s, final=final: cfg.episodes * length * step_s + final
+        known = lengths.get((cfg.map, float(cfg.noise), cfg.learner, cfg.stage.method))
+        if known is not None:
+            out.append(Estimate(steps(0.67 * known), steps(known), steps(1.5 * known), "finished runs"))
+        else:
+            likely = (early * cfg.max_steps) ** 0.5
+            out.append(Estimate(steps(early), steps(likely), steps(cfg.max_steps), "uncalibrated"))
+    return out
 
 
 def physical_memory() -> int:
@@ -74,20 +125,23 @@ def check_memory(jobs: list[Job], replay: list[float], space: list[float]) -> No
             )
 
 
-def print_estimate(
-    jobs: list[Job], costs: list[tuple[float, float]], memory: list[float], space: list[float]
-) -> None:
+def print_estimate(jobs: list[Job], costs: list[Estimate], memory: list[float], space: list[float]) -> None:
     head = f"{'agent':<44} {'map':<16} {'seeds':>5} {'episodes':>9} {'replay GiB':>10} {'states GiB':>10}"
-    print(f"{head} {'hours (low-high)':>17}")
-    for job, (low, high), need, states in zip(jobs, costs, memory, space, strict=True):
-        hours = f"{low / 3600:.2f}-{high / 3600:.2f}"
+    print(f"{head} {'hours (likely, range)':>24}  basis")
+    for job, cost, need, states in zip(jobs, costs, memory, space, strict=True):
+        hours = f"{cost.likely / 3600:.2f} ({cost.low / 3600:.2f}-{cost.high / 3600:.2f})"
         print(
             f"{job.agent:<44} {job.map:<16} {job.config.seeds:>5} {job.config.episodes:>9} "
-            f"{need / 2**30:>10.2f} {states / 2**30:>10.2f} {hours:>17}"
+            f"{need / 2**30:>10.2f} {states / 2**30:>10.2f} {hours:>24}  {cost.basis}"
         )
-    low, high = (sum(c[i] for c in costs) / 3600 for i in (0, 1))
-    print(f"{len(jobs)} runs, estimated {low:.1f} to {high:.1f} hours in total on this machine")
-    print("(low: episodes as short as when training starts; high: every episode lasts max_steps)")
+    likely, low, high = (sum(getattr(c, f) for c in costs) / 3600 for f in ("likely", "low", "high"))
+    print(
+        f"{len(jobs)} runs, estimated {likely:.1f} hours in total on this machine ({low:.1f} to {high:.1f})"
+    )
+    print(
+        "(each run one after another; --jobs N runs N at once. Basis: the episode length of finished runs "
+        "of the same kind, or uncalibrated: between the early episode length and max_steps)"
+    )
     largest = max(2 * m + x for m, x in zip(memory, space, strict=True))
     print(
         f"memory of the largest run: {largest / 2**30:.2f} GiB (machine: {physical_memory() / 2**30:.1f} GiB)"
