@@ -185,7 +185,7 @@ class LoopState:
     """Everything a run carries, per seed (leading axis S on every leaf)."""
 
     learner: Any
-    observer: Any  # the ESR state (None without stages)
+    hook_state: Any  # the state of the run's hooks (observer, on_boundary): the ESR state; None without
     starts: Starts
     episode: Episode
     key: jax.Array
@@ -236,7 +236,7 @@ def init_state(spec: Spec, key: jax.Array, seeds, starts: Starts, observer_init=
         run_key, episode = next_episode(spec.env, starts, run_key)
         return LoopState(
             learner=spec.learner.init(init_key),
-            observer=None if observer_init is None else observer_init(init_key),
+            hook_state=None if observer_init is None else observer_init(init_key),
             starts=starts,
             episode=episode,
             key=run_key,
@@ -271,10 +271,10 @@ def seed_step(spec: Spec, s: LoopState, target: jax.Array, u: jax.Array) -> tupl
         outcome=next_state.outcome,
         region=ep.region,
     )
-    observer = s.observer
+    hook_state = s.hook_state
     if spec.observer is not None:
         step = ObservedStep(item=item, info=info, learner_state=s.learner, active=moves, u=draws.observer)
-        observer = spec.observer.observe(observer, step)
+        hook_state = spec.observer.observe(hook_state, step)
     ret = ep.ret + ep.discount * reward
     finished = moves & done
     record = {
@@ -299,7 +299,7 @@ def seed_step(spec: Spec, s: LoopState, target: jax.Array, u: jax.Array) -> tupl
     )
     s = s.replace(
         learner=learner.end_episode(s.learner, finished),  # epsilon decays before the next step
-        observer=observer,
+        hook_state=hook_state,
         episode=episode,
         episodes=episodes,
         steps=s.steps + moves,
@@ -334,12 +334,12 @@ def _set_row(tree, i, row):
 
 
 def after_boundary(spec: Spec, on_boundary: Callable, s: LoopState):
-    """One seed's ``on_boundary(learner, observer, starts, key, episodes) -> (observer,
-    starts, key)`` and its next episode drawn from the new starts: (observer, starts, key,
-    episode)."""
-    observer, starts, key = on_boundary(s.learner, s.observer, s.starts, s.key, s.episodes)
+    """One seed's ``on_boundary(learner, hook_state, starts, key, episodes) -> (hook_state,
+    starts, key)`` and its next episode drawn from the new starts: (hook_state, starts,
+    key, episode)."""
+    hook_state, starts, key = on_boundary(s.learner, s.hook_state, s.starts, s.key, s.episodes)
     key, episode = next_episode(spec.env, starts, key)
-    return observer, starts, key, episode
+    return hook_state, starts, key, episode
 
 
 def handle_boundaries(spec: Spec, on_boundary: Callable, s: LoopState) -> LoopState:
@@ -349,9 +349,9 @@ def handle_boundaries(spec: Spec, on_boundary: Callable, s: LoopState) -> LoopSt
     def one(i, s):
         def run(s):
             # slices of the row that on_boundary does not read (the replay) are never computed
-            observer, starts, key, episode = after_boundary(spec, on_boundary, _row(s, i))
+            hook_state, starts, key, episode = after_boundary(spec, on_boundary, _row(s, i))
             return s.replace(
-                observer=_set_row(s.observer, i, observer),
+                hook_state=_set_row(s.hook_state, i, hook_state),
                 starts=_set_row(s.starts, i, starts),
                 key=s.key.at[i].set(key),
                 episode=_set_row(s.episode, i, episode),

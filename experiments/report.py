@@ -50,8 +50,8 @@ def _seed_bests(out: Path, row: dict, column: str) -> list[float]:
 def _bars(out, rows, maps, column, title, folder, name):
     """One bar per agent type (its best snapshot, the value printed on it), each seed's
     best as a dot on it: the seeds are visible, not one bar alone."""
-    fig, axes = plt.subplots(1, len(maps), figsize=(5.5 * len(maps), 0.9 + 0.32 * max(
-        sum(r["map"] == m for r in rows) for m in maps)), squeeze=False)  # fmt: skip
+    tallest = max(sum(r["map"] == m for r in rows) for m in maps)
+    fig, axes = plt.subplots(1, len(maps), figsize=(5.5 * len(maps), 1.6 + 0.32 * tallest), squeeze=False)
     for ax, map_name in zip(axes[0], maps, strict=True):
         sub = [r for r in rows if r["map"] == map_name]
         values = [float(r[column]) for r in sub]
@@ -64,10 +64,13 @@ def _bars(out, rows, maps, column, title, folder, name):
             ax.annotate(f"{value:.3f}", (value, i), xytext=(3, 0), textcoords="offset points",
                         va="center", fontsize="x-small")  # fmt: skip
         ax.set_yticks(y, [r["agent"] for r in sub], fontsize="small")
+        if column.endswith("grp"):  # a probability: the whole [0, 1] scale, so that 1e-7 looks like 0
+            ax.set_xlim(0, 1.12)
         ax.set_title(map_name)
         ax.set_xlabel(column.replace("_", " ") + " (bar: best seed; dots: each seed's best)")
         ax.invert_yaxis()
     fig.suptitle(title)
+    fig.tight_layout()
     return _save(fig, folder, name)
 
 
@@ -156,6 +159,7 @@ def _curves(out: Path, rows, map_name, folder):
     for ax in axes[:2].tolist() + axes[3:].tolist():
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize="x-small")
+    fig.tight_layout()
     return _save(fig, folder, f"curves_{map_name}")
 
 

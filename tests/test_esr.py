@@ -47,8 +47,8 @@ def test_schedule_first_evaluation_after_w_then_every_l_and_selection_every_u():
     assert e_orig.shape == (14, 2, run.n_orig) and np.isfinite(e_orig[1:]).all()
     selected = [(i, list(r.selections["episode"])) for i, r in enumerate(out) if len(r.selections["episode"])]
     assert selected == [(1, [200]), (5, [600]), (9, [1000])]  # at W and W + kU, before the last episode
-    assert out[1].selections["pseudo"].shape == (1, 2, run.budget)
-    np.testing.assert_array_equal(np.asarray(final.observer.pseudo.sets), 3)
+    assert out[1].selections["pseudo"].shape == (1, 2, run.hooks.budget)
+    np.testing.assert_array_equal(np.asarray(final.hook_state.pseudo.sets), 3)
     np.testing.assert_array_equal(np.asarray(final.episodes), 1400)
 
 
@@ -85,14 +85,14 @@ def test_pseudo_states_spread_from_a_far_start():
     run = _run("river-deadend", episodes=600, seeds=1, method="eidp", strategy="random", limit="single", B=40)
     final, out = _execute(run)
     space = run.space
-    picked = np.asarray(final.observer.pseudo.states[0])
+    picked = np.asarray(final.hook_state.pseudo.states[0])
     picked = picked[picked >= 0]
     cells = {tuple(p) for p in space.pos[picked]}
     assert len(picked) == 40 and len(cells) == 40  # single cell: one per cell
     rows = space.pos[picked][:, 0]
     start_row = run.env.track.start_cells[:, 0].min()
     assert start_row - rows.min() >= 8 and np.ptp(space.pos[picked][:, 1]) >= 15
-    assert not np.isin(picked, np.asarray(run.orig_index)).any()
+    assert not np.isin(picked, np.asarray(run.hooks.orig_index)).any()
 
 
 def test_reproducible_and_seeds_differ():
@@ -182,7 +182,7 @@ def test_seed_axis_sharded_over_two_host_devices_gives_the_same_run(tmp_path):
         "    state = run.init(jax.random.key(0))\n"
         "    assert len(state.loop.episodes.sharding.device_set) == (2 if flag else 1)\n"
         "    out = [r for _, r in run.calls(state)]\n"
-        "    e = run.all_seeds(state).observer.e_orig\n"
+        "    e = run.all_seeds(state).hook_state.e_orig\n"
         "    np.savez(f'{sys.argv[1]}/r{int(flag)}.npz', *[r.records['discounted_return'] for r in out], e=e)\n"
     )
     tests = str(Path(__file__).parent)

@@ -241,6 +241,7 @@ def test_crash_group_size_counts_distinct_states_when_c_is_a_set(candidates):
 def test_value_drop_at_the_step_cap_follows_the_learners_rule(cap_terminal):
     from types import SimpleNamespace
 
+    from agents.loop import ObservedStep
     from dsmc.esr.pseudo import Candidates, ValueStrategy
     from racetrack_jax import STEP_CAP, EnvParams
 
@@ -248,15 +249,20 @@ def test_value_drop_at_the_step_cap_follows_the_learners_rule(cap_terminal):
     learner = SimpleNamespace(
         config=SimpleNamespace(cap_terminal=cap_terminal), value=lambda state, obs: jnp.float32(30.0)
     )
-    ctx = SimpleNamespace(env=env, env_params=EnvParams())
+    ctx = SimpleNamespace(env=env, env_params=EnvParams(), learner=learner)
     pos = jnp.asarray(env.track.start_cells[0])
     item = SimpleNamespace(next_pos=pos, next_vel=jnp.zeros(2, jnp.int32), outcome=jnp.int32(STEP_CAP))
     c = Candidates(
         count=jnp.zeros(3, jnp.int32), qual=jnp.full(3, -jnp.inf), ring=jnp.zeros(1, jnp.int32),
         ep_t=jnp.int32(0), rnd=None,
     )  # fmt: skip
-    out = ValueStrategy(ctx).observe(
-        c, learner, None, item, {"value": jnp.float32(50.0)}, jnp.int32(1), jnp.bool_(True), None, None
+    step = ObservedStep(
+        item=item,
+        info={"value": jnp.float32(50.0)},
+        learner_state=None,
+        active=jnp.bool_(True),
+        u=jnp.zeros(0),
     )
+    out = ValueStrategy(ctx).observe(c, step, jnp.int32(1), jnp.bool_(True))
     # terminal cap: V(s) - r = 50 - 0; bootstrapped cap: V(s) - V(s') = 50 - 30
     assert float(out.qual[1]) == (50.0 if cap_terminal else 20.0)

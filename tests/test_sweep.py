@@ -557,7 +557,13 @@ def test_the_estimate_takes_its_episode_length_from_finished_runs(tmp_path):
     from experiments.sweep.budget import estimate
 
     job = build_jobs(load_preset(str(TINY)), episodes=200)[0]  # DQN on barto-small, noise 0.1
-    row = {"map": "barto-small", "noise": 0.1, "learner": "dqn", "method": "none", "mean_episode_length": 20.0}
+    row = {
+        "map": "barto-small",
+        "noise": 0.1,
+        "learner": "dqn",
+        "method": "none",
+        "mean_episode_length": 20.0,
+    }
     atomic_write_json(tmp_path / "done" / "summary.json", {"row": row})
     uncalibrated, calibrated = estimate([job])[0], estimate([job], [tmp_path])[0]
     assert uncalibrated.basis == "uncalibrated" and calibrated.basis == "finished runs"

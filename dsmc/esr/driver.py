@@ -221,7 +221,7 @@ class Run:
 
     def _stage_point_before_training(self, s: loop.LoopState) -> loop.LoopState:
         esr, starts, key, episode = loop.after_boundary(self.spec, self.hooks.on_boundary, s)
-        return s.replace(observer=esr, starts=starts, key=key, episode=episode)
+        return s.replace(hook_state=esr, starts=starts, key=key, episode=episode)
 
     def all_seeds(self, state: RunState) -> loop.LoopState:
         """Every seed's loop state, in seed order (the done ones and any still training)."""
@@ -333,12 +333,12 @@ class Run:
         records |= {k: np.asarray(v[i]) for k, v in diagnostics.items()}
         if self.staged:
             blocks = slice(call.start // block + 1, call.end // block + 1)
-            records["e_orig"] = np.asarray(s.observer.e_orig_log[i, blocks])
-            records["psi"] = np.asarray(s.observer.psi_log[i, blocks])
+            records["e_orig"] = np.asarray(s.hook_state.e_orig_log[i, blocks])
+            records["psi"] = np.asarray(s.hook_state.psi_log[i, blocks])
         selections, episodes = {}, np.zeros(0, np.int64)
         if self.restarts:
             js = self.hooks.selection_episodes(call.start, call.end)
-            selections = {k: np.asarray(v[i])[js] for k, v in s.observer.selections.as_dict().items()}
+            selections = {k: np.asarray(v[i])[js] for k, v in s.hook_state.selections.as_dict().items()}
             stage = self.config.stage
             episodes = np.array([stage.W + j * stage.U for j in js], np.int64)
         leaves = [np.asarray(p[i]) for p in jax.tree.leaves(params)]

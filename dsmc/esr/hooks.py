@@ -44,7 +44,7 @@ class Selections:
 
 @struct.dataclass
 class ESRState:
-    """The ESR state of one seed, threaded through the loop as its observer state: the
+    """The ESR state of one seed, threaded through the loop as its hook state (``LoopState.hook_state``): the
     candidates C, the pseudo set P, E(J_O), psi, and the logs of every stage of the run
     (NaN / -1 where a stage has not run)."""
 

@@ -297,7 +297,13 @@ class PseudoStates:
         return self.strategy.observe(c, step, jnp.maximum(state, 0), fresh)
 
     def select(self, c: Candidates, p: PseudoSet, key) -> tuple[Candidates, PseudoSet]:
-        """P_{j+1} from the candidates, topped up from earlier sets, archived; C cleared."""
+        """P_{j+1} from the candidates, topped up from earlier sets, archived; C cleared.
+
+        The top-up (Algorithm 7 line 27: "add the B - |P_{j+1}| most qualified s in P_j,
+        ..., P_0") takes the most qualified earlier states that are not in P_{j+1}, with no
+        distance limit: the text puts none on it, and its example (Figure 5.2) tops up a
+        set that the limit left short. So a topped-up state may share a cell with a new
+        pick under the single-cell limit."""
         ctx = self.ctx
         scores = self.strategy.scores(c, key)
         picked = select_states(

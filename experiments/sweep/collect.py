@@ -18,9 +18,13 @@ import sys
 from pathlib import Path
 
 from experiments.sweep.errors import SweepError
-from experiments.sweep.folder import SweepFolder, read_json, run_slug
+from experiments.sweep.folder import RunFolder, SweepFolder, atomic_write_json, read_json, run_slug
 
 KEPT = ("config.json", "summary.json", "curves.npz", "best.npz", "log.txt")
+
+
+def _calls(run: Path) -> range:
+    return range(len(list(run.glob("call-*.npz"))))
 
 
 def collect(sources: list[Path], into: Path) -> list[str]:
@@ -41,6 +45,12 @@ def collect(sources: list[Path], into: Path) -> list[str]:
             for name in KEPT:
                 if (run / name).exists():
                     shutil.copyfile(run / name, into / slug / name)
+            if "mean_episode_length" not in row and (run / "call-0000.npz").exists():
+                # a run summarised before the column existed: its call files still count its steps
+                summary = read_json(summary_path, "that run cannot be collected")
+                steps = sum(RunFolder(source, run.name).read_call(i).useful_steps for i in _calls(run))
+                summary["row"]["mean_episode_length"] = steps / (row["episodes"] * row["seeds"])
+                atomic_write_json(into / slug / "summary.json", summary)
             grid["jobs"][slug] = config
             copied.append(slug)
     target.write_grid(grid)
