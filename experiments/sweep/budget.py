@@ -4,6 +4,7 @@ and the measured time estimate of ``--dry-run``."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import time
@@ -47,12 +48,12 @@ def finished_lengths(folders: list[Path]) -> dict[tuple, float]:
     return {k: sum(v) / len(v) for k, v in lengths.items()}
 
 
-def _probe(cfg) -> tuple[float, float, float]:
+@functools.lru_cache(maxsize=64)  # one probe per kind of run in a process
+def _probe(probe_config) -> tuple[float, float, float]:
     """(seconds per environment step of all seeds, early episode length, seconds of one
-    exact evaluation of a snapshot) from a compiled probe of two blocks with their stages."""
-    block = cfg.stage.block
-    stage = dataclasses.replace(cfg.stage, W=block, U=block)
-    probe = Run(dataclasses.replace(cfg, episodes=2 * block, stage=stage, snapshot_every=block))
+    exact evaluation of a snapshot) from a compiled probe run (``probe_config``)."""
+    cfg, block = probe_config, probe_config.stage.block
+    probe = Run(probe_config)
     for _ in range(2):  # the second pass runs compiled code
         state, started = probe.init(jax.random.key(0)), time.perf_counter()
         results = [result for _, result in probe.calls(state)]
@@ -75,13 +76,13 @@ def estimate(jobs: list[Job], folders: list[Path] = ()) -> list[Estimate]:
     a range of 0.67-1.5 times it; with none, the likely figure is the geometric mean of the
     early length (low) and max_steps (high)."""
     lengths = finished_lengths([*folders, CALIBRATION])
-    probes, out = {}, []
+    out = []
     for job in jobs:
         cfg = job.config
-        key = (cfg.learner, cfg.stage.method, cfg.stage.evaluation, cfg.map, cfg.noise, cfg.seeds)
-        if key not in probes:
-            probes[key] = _probe(cfg)
-        step_s, early, evaluation = probes[key]
+        block = cfg.stage.block  # two blocks with their stages
+        stage = dataclasses.replace(cfg.stage, W=block, U=block)
+        probe = dataclasses.replace(cfg, episodes=2 * block, stage=stage, snapshot_every=block)
+        step_s, early, evaluation = _probe(probe)
         snapshots = -(-cfg.episodes // cfg.snapshot_every)
         final = snapshots * cfg.seeds * evaluation
         steps = lambda length, cfg=cfg, step_s=step_s, final=final: cfg.episodes * length * step_s + final
