@@ -573,3 +573,19 @@ def test_the_estimate_takes_its_episode_length_from_finished_runs(tmp_path):
     atomic_write_json(tmp_path / "done" / "summary.json", {"row": twice})
     longer = estimate([job], [tmp_path])[0]
     assert longer.likely > calibrated.likely  # the steps scale with the measured length
+
+
+def test_collect_gathers_finished_runs_small_files_and_their_table(tmp_path):
+    from experiments.sweep.collect import collect
+
+    source = ROOT / "results" / "reproduction"
+    if not (source / "results.csv").exists():
+        pytest.skip("no committed results to collect")
+    copied = collect([source], tmp_path / "kept")
+    assert sorted(copied) == sorted(p.parent.name for p in source.glob("*/summary.json"))
+    for slug in copied:
+        names = {p.name for p in (tmp_path / "kept" / slug).iterdir()}
+        assert names <= set(RunFolder.KEPT) and "summary.json" in names and not any("call-" in n for n in names)
+    assert _rows(tmp_path / "kept" / "results.csv") == _rows(source / "results.csv")
+    with pytest.raises(SweepError, match="no such results folder"):
+        collect([tmp_path / "absent"], tmp_path / "kept")

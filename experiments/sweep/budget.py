@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import os
 import time
 from pathlib import Path
@@ -15,6 +14,7 @@ import jax
 import dsmc
 from dsmc.esr import Run
 from experiments.sweep.errors import SweepError
+from experiments.sweep.folder import SweepFolder
 from experiments.sweep.presets import Job
 from racetrack_jax import Racetrack, load_track
 
@@ -38,12 +38,13 @@ def finished_lengths(folders: list[Path]) -> dict[tuple, float]:
     per (map, noise, learner, method): what a run of the same kind will take."""
     lengths: dict[tuple, list[float]] = {}
     for folder in folders:
-        for path in sorted(folder.glob("*/summary.json")):
+        sweep = SweepFolder(folder)
+        for name in sweep.finished():
             try:
-                row = json.loads(path.read_text())["row"]
+                row = sweep.run(name).summary()["row"]
                 key = (row["map"], float(row["noise"]), row["learner"], row["method"])
                 lengths.setdefault(key, []).append(float(row["mean_episode_length"]))
-            except (OSError, ValueError, KeyError):
+            except (SweepError, ValueError, KeyError):
                 continue  # an older or unreadable summary: no calibration from it
     return {k: sum(v) / len(v) for k, v in lengths.items()}
 

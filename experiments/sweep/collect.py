@@ -13,18 +13,11 @@ and ``python -m experiments.sweep --preset P --out DIR`` runs what of P is not t
 from __future__ import annotations
 
 import argparse
-import shutil
 import sys
 from pathlib import Path
 
 from experiments.sweep.errors import SweepError
-from experiments.sweep.folder import RunFolder, SweepFolder, atomic_write_json, read_json, run_slug
-
-KEPT = ("config.json", "summary.json", "curves.npz", "best.npz", "log.txt")
-
-
-def _calls(run: Path) -> range:
-    return range(len(list(run.glob("call-*.npz"))))
+from experiments.sweep.folder import RunFolder, SweepFolder, run_slug
 
 
 def collect(sources: list[Path], into: Path) -> list[str]:
@@ -36,22 +29,18 @@ def collect(sources: list[Path], into: Path) -> list[str]:
     for source in sources:
         if not source.is_dir():
             raise SweepError(f"{source}: no such results folder")
-        for summary_path in sorted(source.glob("*/summary.json")):
-            run = summary_path.parent
-            config = read_json(run / "config.json", "that run cannot be collected")
-            row = read_json(summary_path, "that run cannot be collected")["row"]
+        for name in SweepFolder(source).finished():
+            run = RunFolder(source, name)
+            summary = run.summary()
+            row = summary["row"]
             slug = run_slug(row["agent"], row["map"], float(row["noise"]))
-            (into / slug).mkdir(exist_ok=True)
-            for name in KEPT:
-                if (run / name).exists():
-                    shutil.copyfile(run / name, into / slug / name)
-            if "mean_episode_length" not in row and (run / "call-0000.npz").exists():
+            run.copy_results(target.run(slug))
+            if "mean_episode_length" not in row and run.n_calls:
                 # a run summarised before the column existed: its call files still count its steps
-                summary = read_json(summary_path, "that run cannot be collected")
-                steps = sum(RunFolder(source, run.name).read_call(i).useful_steps for i in _calls(run))
-                summary["row"]["mean_episode_length"] = steps / (row["episodes"] * row["seeds"])
-                atomic_write_json(into / slug / "summary.json", summary)
-            grid["jobs"][slug] = config
+                steps = sum(run.read_call(i).useful_steps for i in range(run.n_calls))
+                row["mean_episode_length"] = steps / (row["episodes"] * row["seeds"])
+                target.run(slug).finish(summary)
+            grid["jobs"][slug] = run.stored_config()
             copied.append(slug)
     target.write_grid(grid)
     target.write_table(target.rows(list(grid["jobs"])))

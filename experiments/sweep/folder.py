@@ -26,6 +26,7 @@ import json
 import os
 import pickle
 import re
+import shutil
 import zipfile
 from pathlib import Path
 
@@ -133,6 +134,14 @@ def from_host(tree, like):
 class RunFolder:
     """The files of one run (agent type, map, noise) under a results folder."""
 
+    KEPT = (
+        "config.json",
+        "summary.json",
+        "curves.npz",
+        "best.npz",
+        "log.txt",
+    )  # a finished run's small files
+
     def __init__(self, out: Path, slug: str):
         self.slug, self.path = slug, out / slug
         self.restart_hint = f"run again with --restart-run {slug} to discard this run's partial state"
@@ -179,6 +188,11 @@ class RunFolder:
             useful_steps=int(arrays["useful_steps"]),
             computed_steps=int(arrays["computed_steps"]),
         )
+
+    @property
+    def n_calls(self) -> int:
+        """Call files the folder holds."""
+        return len(list(self.path.glob("call-*.npz")))
 
     def check_calls(self, n: int) -> None:
         """Calls 0 .. n-1 are there and readable (found now, not after training)."""
@@ -233,6 +247,13 @@ class RunFolder:
         for path in stale:
             path.unlink(missing_ok=True)
 
+    def copy_results(self, to: RunFolder) -> None:
+        """This run's small files (``KEPT``: no call files, no checkpoint) into ``to``."""
+        to.path.mkdir(parents=True, exist_ok=True)
+        for name in self.KEPT:
+            if self.file(name).exists():
+                shutil.copyfile(self.file(name), to.file(name))
+
     def finish(self, summary: dict) -> None:
         atomic_write_json(self.file("summary.json"), summary)
         self.file("checkpoint.pkl").unlink(missing_ok=True)  # the summary and the calls hold everything kept
@@ -276,10 +297,14 @@ class SweepFolder:
     def write_grid(self, grid: dict) -> None:
         atomic_write_json(self.path / "sweep.json", grid)
 
+    def finished(self) -> list[str]:
+        """The runs in the folder that have a summary, by folder name."""
+        return sorted(p.parent.name for p in self.path.glob("*/summary.json"))
+
     def rows(self, order: list[str]) -> list[dict]:
         """One row per finished run in the folder, whatever command ran it; runs of
         ``order`` (the folder's grid) first, in that order."""
-        finished = {p.parent.name for p in self.path.glob("*/summary.json")}
+        finished = set(self.finished())
         slugs = [s for s in order if s in finished] + sorted(finished - set(order))
         return [self.run(s).summary()["row"] for s in slugs]
 

@@ -27,18 +27,21 @@ def prepare(folder: RunFolder, job: Job) -> None:
     starts afresh; any other changed configuration is refused, naming what changed."""
     wanted, stored = job_record(job), folder.stored_config()
     if stored is not None:
-        changes = config_changes(stored, wanted)
-        if changes and folder.diverged:  # the diverged run is of no use: start afresh
+        changes = config_changes(stored, wanted, ignore=("track_sha1",))
+        track = (stored.get("track_sha1"), wanted["track_sha1"])
+        if (
+            changes or track[0] != track[1]
+        ) and folder.diverged:  # the diverged run is of no use: start afresh
             folder.discard()
-        elif changes == [f"track_sha1: {stored.get('track_sha1')!r} -> {wanted['track_sha1']!r}"]:
-            raise SweepError(
-                f"the track {job.config.map!r} changed since the run in {folder.path} started (content "
-                f"{stored.get('track_sha1')} -> {wanted['track_sha1']}); restore it, or use another --out"
-            )
         elif changes:
             raise SweepError(
                 f"{folder.path} holds a run of a different configuration ({'; '.join(changes)}); "
                 f"run again with --restart-run {folder.slug} to discard it, or use another --out"
+            )
+        elif track[0] != track[1]:
+            raise SweepError(
+                f"the track {job.config.map!r} changed since the run in {folder.path} started (content "
+                f"{track[0]} -> {track[1]}); restore it, or use another --out"
             )
     folder.write_config(wanted)
 
