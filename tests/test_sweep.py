@@ -585,7 +585,9 @@ def test_collect_gathers_finished_runs_small_files_and_their_table(tmp_path):
     assert sorted(copied) == sorted(p.parent.name for p in source.glob("*/summary.json"))
     for slug in copied:
         names = {p.name for p in (tmp_path / "kept" / slug).iterdir()}
-        assert names <= set(RunFolder.KEPT) and "summary.json" in names and not any("call-" in n for n in names)
+        assert (
+            names <= set(RunFolder.KEPT) and "summary.json" in names and not any("call-" in n for n in names)
+        )
     assert _rows(tmp_path / "kept" / "results.csv") == _rows(source / "results.csv")
     with pytest.raises(SweepError, match="no such results folder"):
         collect([tmp_path / "absent"], tmp_path / "kept")
