@@ -534,7 +534,8 @@ def test_every_method_is_judged_on_the_same_snapshots():
 
 
 def test_config_changes_name_each_setting_and_ignore_what_a_run_does_not_read():
-    from experiments.sweep.presets import config_changes, job_record
+    from experiments.sweep.folder import config_changes
+    from experiments.sweep.presets import job_record
 
     dqn, eidp = build_jobs(load_preset(str(TINY)))[:2]
     record = job_record(eidp)

@@ -14,8 +14,8 @@ from experiments.report import ReportError, build_report
 from experiments.sweep.budget import check_memory, estimate, print_estimate, space_memory
 from experiments.sweep.errors import SweepError
 from experiments.sweep.executors import LocalExecutor, RayExecutor, default_jobs
-from experiments.sweep.folder import FolderLock, SweepFolder
-from experiments.sweep.presets import Job, build_jobs, config_changes, job_record, load_preset, preset_names
+from experiments.sweep.folder import FolderLock, SweepFolder, config_changes
+from experiments.sweep.presets import Job, build_jobs, job_record, load_preset, preset_names
 from experiments.sweep.runner import run_job
 
 DESCRIPTION = package.__doc__.split("\n\nModules:")[0]

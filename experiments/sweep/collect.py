@@ -37,7 +37,7 @@ def collect(sources: list[Path], into: Path) -> list[str]:
             run.copy_results(target.run(slug))
             if "mean_episode_length" not in row and run.n_calls:
                 # a run summarised before the column existed: its call files still count its steps
-                steps = sum(run.read_call(i).useful_steps for i in range(run.n_calls))
+                steps = sum(call.useful_steps for call in run.read_calls())
                 row["mean_episode_length"] = steps / (row["episodes"] * row["seeds"])
                 target.run(slug).finish(summary)
             grid["jobs"][slug] = run.stored_config()

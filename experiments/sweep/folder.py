@@ -34,7 +34,7 @@ import jax
 import numpy as np
 
 from agents import replay
-from dsmc.esr import CallResult, Checkpoint
+from dsmc.esr import CallResult, Checkpoint, RunConfig
 from experiments.sweep.errors import SweepError
 
 
@@ -131,6 +131,48 @@ def from_host(tree, like):
     return jax.tree.map(lambda x, ref: x if _is_key(ref) else jax.numpy.asarray(x, ref.dtype), restored, like)
 
 
+def _flat(record: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, value in record.items():
+        if isinstance(value, dict):
+            out |= _flat(value, f"{prefix}{key}.")
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+DEFAULTS = _flat(
+    json.loads(json.dumps(dataclasses.asdict(RunConfig())))
+)  # a key a stored run lacks had its default then
+
+
+def _read_by_the_run(flat: dict) -> dict:
+    """The settings a run reads: not the other learner's section, and of a plain run's
+    [stage] only ``prop`` (the final evaluation's metric)."""
+    ppo = flat.get("learner", DEFAULTS["learner"]) == "ppo"
+    plain = flat.get("stage.method", DEFAULTS["stage.method"]) == "none"
+    skip = lambda key: (
+        key.startswith("dqn." if ppo else "ppo.")
+        or (plain and key.startswith("stage.") and key != "stage.prop")
+    )
+    return {k: v for k, v in flat.items() if not skip(k)}
+
+
+def config_changes(stored: dict, wanted: dict, ignore: tuple[str, ...] = ()) -> list[str]:
+    """The settings a run reads in which a stored run's record differs from the wanted
+    one, as "key: old -> new"; a key the stored record lacks (written before the key
+    existed) counts as its default."""
+    old, new = _flat(stored), _flat(wanted)
+    keys = set(old) | set(new)
+    old = _read_by_the_run({k: old.get(k, DEFAULTS.get(k)) for k in keys})
+    new = _read_by_the_run({k: new.get(k, DEFAULTS.get(k)) for k in keys})
+    changes = []
+    for key in sorted(set(old) | set(new)):
+        if key not in ignore and old.get(key) != new.get(key):
+            changes.append(f"{key}: {old.get(key)!r} -> {new.get(key)!r}")
+    return changes
+
+
 class RunFolder:
     """The files of one run (agent type, map, noise) under a results folder."""
 
@@ -164,6 +206,12 @@ class RunFolder:
     def write_config(self, record: dict) -> None:
         atomic_write_json(self.file("config.json"), record)
 
+    def compatible(self, wanted: dict) -> list[str]:
+        """How the stored configuration differs from ``wanted`` (``config_changes``, the
+        track's content left out); [] when there is none or it is the same."""
+        stored = self.stored_config()
+        return [] if stored is None else config_changes(stored, wanted, ignore=("track_sha1",))
+
     @property
     def started(self) -> bool:
         return self.file("config.json").exists()
@@ -193,6 +241,10 @@ class RunFolder:
     def n_calls(self) -> int:
         """Call files the folder holds."""
         return len(list(self.path.glob("call-*.npz")))
+
+    def read_calls(self) -> list[CallResult]:
+        """Every call file, in plan order."""
+        return [self.read_call(i) for i in range(self.n_calls)]
 
     def check_calls(self, n: int) -> None:
         """Calls 0 .. n-1 are there and readable (found now, not after training)."""

@@ -18,7 +18,7 @@ from experiments.evaluate import final_evaluation
 from experiments.sweep.budget import physical_memory
 from experiments.sweep.errors import SweepError
 from experiments.sweep.folder import RunFolder
-from experiments.sweep.presets import Job, config_changes, job_record
+from experiments.sweep.presets import Job, job_record
 from experiments.sweep.progress import Progress
 
 
@@ -27,7 +27,7 @@ def prepare(folder: RunFolder, job: Job) -> None:
     starts afresh; any other changed configuration is refused, naming what changed."""
     wanted, stored = job_record(job), folder.stored_config()
     if stored is not None:
-        changes = config_changes(stored, wanted, ignore=("track_sha1",))
+        changes = folder.compatible(wanted)
         track = (stored.get("track_sha1"), wanted["track_sha1"])
         if (
             changes or track[0] != track[1]
