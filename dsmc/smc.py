@@ -3,6 +3,7 @@ Markov chain is sampled ``runs`` times from each of N start states in one jitted
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import partial
 
 import chex
@@ -189,6 +190,8 @@ def evaluate(
     runs: int | None = None,
     metric: str = "grp",
     chunk: int = DEFAULT_CHUNK,
+    batch: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> EvalResult:
     """Statistical evaluation of a deterministic ``policy`` from each (pos[i], vel[i]).
 
@@ -196,6 +199,12 @@ def evaluate(
     return: range goal - crash reward). Discounted return uses gamma = ``params.discount`` (0.99), the reward
     of step t weighted by gamma^t, as racetrackgym's evaluator does. The same key gives
     the same result; different keys give independent runs.
+
+    ``batch``: evaluate the states ``batch`` at a time (one compiled call each, the last
+    padded to the same shape), calling ``progress(states done, states)`` after each; the
+    evaluation from every cell of a large map takes minutes, and this is how it reports.
+    Batch b draws from ``fold_in(key, b)``, so a result depends on ``batch`` (None: one call,
+    every state in it).
     """
     value_range = metric_range(metric, params)
     runs = sample_size(eps, kappa, value_range) if runs is None else int(runs)
@@ -203,8 +212,24 @@ def evaluate(
         raise ValueError(f"runs must be at least 1, got {runs}")
     if chunk < 1:
         raise ValueError(f"chunk must be at least 1, got {chunk}")
+    if batch is not None and batch < 1:
+        raise ValueError(f"batch must be at least 1, got {batch}")
     pos, vel = given_states(env, pos, vel)
-    sums = _evaluate_sums(
-        env, params, as_policy(policy), jnp.asarray(pos), jnp.asarray(vel), key, runs, chunk
-    )
+    policy, n_states = as_policy(policy), pos.shape[0]
+    if batch is None or batch >= n_states:
+        sums = _evaluate_sums(env, params, policy, jnp.asarray(pos), jnp.asarray(vel), key, runs, chunk)
+        if progress is not None:
+            progress(n_states, n_states)
+    else:
+        parts = []
+        for b, first in enumerate(range(0, n_states, batch)):
+            take = np.minimum(np.arange(first, first + batch), n_states - 1)  # the last padded
+            part = _evaluate_sums(
+                env, params, policy, jnp.asarray(pos[take]), jnp.asarray(vel[take]),
+                jax.random.fold_in(key, b), runs, chunk,
+            )  # fmt: skip
+            parts.append({k: np.asarray(v)[: n_states - first] for k, v in part.items()})
+            if progress is not None:
+                progress(min(first + batch, n_states), n_states)
+        sums = {k: jnp.asarray(np.concatenate([part[k] for part in parts])) for k in SUMS}
     return summarize(sums, runs, float(hoeffding_half_width(runs, kappa, value_range)))

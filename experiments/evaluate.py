@@ -11,6 +11,7 @@ pseudo-state counts of its call files), ``score_snapshots``, ``describe_best`` a
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import jax
 import jax.numpy as jnp
@@ -24,12 +25,17 @@ CURVE_NAMES = (
 )  # fmt: skip
 
 
-def _values(env, params, policy, pos, vel, engine, key):
-    """(GRP, return, variance) per state, exact or statistical."""
+GLOBAL_BATCH = 4096  # states per compiled call of a statistical global evaluation (a progress line's unit)
+
+
+def _values(env, params, policy, pos, vel, engine, key, progress=None):
+    """(GRP, return, variance) per state, exact or statistical; a statistical evaluation
+    with ``progress`` runs in batches of states and reports after each."""
     if engine == "exact":
         table = dsmc.exact(env, params, policy)
         return tuple(np.asarray(f(pos, vel)) for f in (table.grp_at, table.return_at, table.var_at))
-    result = dsmc.evaluate(env, params, policy, pos, vel, key)
+    batch = None if progress is None else GLOBAL_BATCH
+    result = dsmc.evaluate(env, params, policy, pos, vel, key, batch=batch, progress=progress)
     return np.asarray(result.grp), np.asarray(result.mean_return), np.asarray(result.return_var)
 
 
@@ -112,15 +118,38 @@ def best_snapshot(scores: list[Score], prop: str, engine: str) -> list[Score]:
     return sorted(tied, key=lambda r: r.episode)[-10:] if engine == "smc" else tied
 
 
-def describe_best(run, tied: list[Score], engine: str, key) -> tuple[Score, np.ndarray, np.ndarray]:
+def describe_best(
+    run, tied: list[Score], engine: str, key, progress=None
+) -> tuple[Score, np.ndarray, np.ndarray]:
     """The tied snapshot with the best global GRP (a tie at 0, say), and its GRP and
-    return per free cell."""
+    return per free cell; a statistical evaluation reports every tenth of the cells to
+    ``progress`` (from every cell of a large map it takes minutes)."""
     env, params = run.env, run.env_params
     free = jnp.asarray(env.track.free_cells)
-    global_of = lambda r: _values(env, params, r.policy, free, jnp.zeros_like(free), engine, key)
-    described = [(global_of(r), r) for r in tied]
+
+    def global_of(n: int, r: Score):
+        what = f"final evaluation: global GRP of snapshot {n + 1} of {len(tied)} tied (episode {r.episode}, seed {r.seed})"
+        report = None if progress is None or engine == "exact" else _tenths(progress, what)
+        return _values(env, params, r.policy, free, jnp.zeros_like(free), engine, key, report)
+
+    described = [(global_of(n, r), r) for n, r in enumerate(tied)]
     (g_grp, g_ret, _), best = max(described, key=lambda x: float(np.mean(x[0][0])))
     return best, g_grp, g_ret
+
+
+def _tenths(progress, what: str, every_s: float = 60.0):
+    """A ``dsmc.evaluate`` progress callback that tells ``progress`` each tenth of the
+    states, or sooner when ``every_s`` seconds passed since its last line."""
+    told, last = 0, time.perf_counter()  # the last tenth told, and when
+
+    def report(done: int, total: int) -> None:
+        nonlocal told, last
+        tenth = 10 * done // total
+        if tenth > told or time.perf_counter() - last > every_s:
+            told, last = tenth, time.perf_counter()
+            progress(f"{what}: {done:,} of {total:,} cells")
+
+    return report
 
 
 def results_row(agent, map_name, cfg, best: Score, g_grp, g_ret, optimal_initial, engine, n_tied, diverged_seeds, work) -> dict:  # fmt: skip
@@ -171,7 +200,7 @@ def final_evaluation(
     curves, pseudo_count, (useful, computed) = read_curves(run, folder)
     scores, key = score_snapshots(run, folder, template, healthy, engine, jax.random.key(1), progress)
     tied = best_snapshot(scores, cfg.stage.prop, engine)
-    best, g_grp, g_ret = describe_best(run, tied, engine, key)
+    best, g_grp, g_ret = describe_best(run, tied, engine, key, progress)
     orig = jnp.asarray(run.original_pos)
     optimal_initial = float("nan")
     if with_optimal:

@@ -192,6 +192,30 @@ def test_evaluate_is_deterministic_and_keys_are_independent():
     assert a.runs == 50 and float(a.mean_length.max()) <= params.max_steps
 
 
+def test_a_batched_evaluation_reports_after_each_batch_and_is_each_batch_on_its_own_key():
+    env = Racetrack(load_track("barto-small"))
+    params = EnvParams(noise_prob=0.5)
+    pos, vel = dsmc.free_states(env)
+    pos, vel = pos[:10], vel[:10]
+    told = []
+    run = lambda pos, vel, key, **kw: dsmc.evaluate(
+        env, params, _fixed_policy, pos, vel, key, runs=50, chunk=1000, **kw
+    )
+    batched = run(pos, vel, jax.random.key(1), batch=4, progress=lambda *a: told.append(a))
+    assert told == [(4, 10), (8, 10), (10, 10)]
+    # batch b is the evaluation of its states (the last padded with its last) on fold_in(key, b)
+    parts = [
+        run(pos[take], vel[take], jax.random.fold_in(jax.random.key(1), b)).mean_return[:n]
+        for b, (take, n) in enumerate([(slice(0, 4), 4), (slice(4, 8), 4), ([8, 9, 9, 9], 2)])
+    ]
+    np.testing.assert_array_equal(batched.mean_return, np.concatenate(parts))
+    # a batch as large as the states is the unbatched call
+    whole = run(pos, vel, jax.random.key(1))
+    np.testing.assert_array_equal(run(pos, vel, jax.random.key(1), batch=10).grp, whole.grp)
+    with pytest.raises(ValueError, match="batch must be at least 1"):
+        run(pos, vel, jax.random.key(1), batch=0)
+
+
 def test_return_metric_sample_size_and_given_states():
     env = Racetrack(load_track("barto-small"))
     params = EnvParams(noise_prob=0.1)

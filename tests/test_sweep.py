@@ -13,6 +13,7 @@ import types
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -24,6 +25,7 @@ from experiments.sweep.errors import SweepError
 from experiments.sweep.folder import FolderLock, RunFolder, atomic_write_json
 from experiments.sweep.presets import build_jobs, load_preset
 from experiments.sweep.runner import run_job
+from racetrack_jax import FunctionPolicy, Racetrack, load_track
 
 TINY = Path(__file__).parent / "data" / "tiny.toml"
 ROOT = Path(__file__).resolve().parents[1]
@@ -574,6 +576,29 @@ def test_the_estimate_takes_its_episode_length_from_finished_runs(tmp_path):
     atomic_write_json(tmp_path / "done" / "summary.json", {"row": twice})
     longer = estimate([job], [tmp_path])[0]
     assert longer.likely > calibrated.likely  # the steps scale with the measured length
+    # a statistical final evaluation: its rollouts measured, up to 10 tied global evaluations
+    smc = estimate([job], [tmp_path], "smc")[0]
+    assert 0 < smc.low < smc.likely < smc.high and smc.likely != longer.likely
+
+
+def test_a_statistical_global_evaluation_reports_its_progress(monkeypatch):
+    from experiments import evaluate
+
+    told = []
+    report = evaluate._tenths(told.append, "global", every_s=1e9)
+    for done in range(0, 101, 4):  # 4 states a batch
+        report(done, 100)
+    assert told == [f"global: {n:,} of 100 cells" for n in (12, 20, 32, 40, 52, 60, 72, 80, 92, 100)]
+    monkeypatch.setattr(evaluate, "GLOBAL_BATCH", 8)
+    env = Racetrack(load_track("barto-small"))
+    pos = jnp.asarray(env.track.free_cells[:20])
+    policy = FunctionPolicy(lambda obs: jnp.full(obs.shape[:-1], 4))
+    lines = []
+    evaluate._values(
+        env, env.default_params, policy, pos, jnp.zeros_like(pos), "smc", jax.random.key(0),
+        lambda *told: lines.append(told),
+    )  # fmt: skip
+    assert lines == [(8, 20), (16, 20), (20, 20)]
 
 
 def test_collect_gathers_finished_runs_small_files_and_their_table(tmp_path):

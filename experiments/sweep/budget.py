@@ -13,6 +13,7 @@ import jax
 
 import dsmc
 from dsmc.esr import Run
+from dsmc.smc import DEFAULT_CHUNK
 from experiments.sweep.errors import SweepError
 from experiments.sweep.folder import SweepFolder
 from experiments.sweep.presets import Job
@@ -49,50 +50,98 @@ def finished_lengths(folders: list[Path]) -> dict[tuple, float]:
     return {k: sum(v) / len(v) for k, v in lengths.items()}
 
 
-@functools.lru_cache(maxsize=64)  # one probe per kind of run in a process
-def _probe(probe_config) -> tuple[float, float, float]:
-    """(seconds per environment step of all seeds, early episode length, seconds of one
-    exact evaluation of a snapshot) from a compiled probe run (``probe_config``)."""
+@dataclasses.dataclass(frozen=True)
+class Probe:
+    """What a short compiled run of a job's kind measured: seconds per environment step of
+    all seeds in training, the early episode length, and the final evaluation's unit cost
+    (``evaluation_s``): seconds of one exact evaluation of a snapshot, or seconds per
+    rollout step of a statistical one."""
+
+    step_s: float
+    early_length: float
+    evaluation_s: float
+
+
+@functools.lru_cache(maxsize=64)  # one training probe per kind of run in a process
+def _train_probe(probe_config) -> tuple[float, float, Run, object]:
+    """Train ``probe_config`` (two blocks with their stages) twice, the second time
+    compiled: (seconds per step of all seeds, early episode length, the run, its policy)."""
     cfg, block = probe_config, probe_config.stage.block
     probe = Run(probe_config)
-    for _ in range(2):  # the second pass runs compiled code
+    for _ in range(2):
         state, started = probe.init(jax.random.key(0)), time.perf_counter()
         results = [result for _, result in probe.calls(state)]
         seconds = time.perf_counter() - started
     useful = sum(r.useful_steps for r in results)
     computed = sum(r.computed_steps for r in results)
     policy = probe.learner.policy(jax.tree.map(lambda x: x[0], probe.all_seeds(state).learner))
+    return seconds / (computed / cfg.seeds), useful / (cfg.seeds * 2 * block), probe, policy
+
+
+@functools.lru_cache(maxsize=64)
+def _probe(probe_config, engine: str) -> Probe:
+    """The training probe and ``engine``'s evaluation of its policy, each run twice (the
+    second compiled); only that engine is built (an exact evaluation cannot be on a map too
+    large for it)."""
+    step_s, early, probe, policy = _train_probe(probe_config)
     for _ in range(2):
         started = time.perf_counter()
-        jax.block_until_ready(dsmc.exact(probe.env, probe.env_params, policy).grp)
-        evaluation = time.perf_counter() - started
-    return seconds / (computed / cfg.seeds), useful / (cfg.seeds * 2 * block), evaluation
+        if engine == "exact":
+            jax.block_until_ready(dsmc.exact(probe.env, probe.env_params, policy).grp)
+            evaluation_s = time.perf_counter() - started
+        else:  # enough episodes to fill the rollout pool a few times
+            pos, vel = dsmc.start_states(probe.env)
+            runs = -(-4 * DEFAULT_CHUNK // len(pos))
+            result = dsmc.evaluate(
+                probe.env, probe.env_params, policy, pos, vel, jax.random.key(0), runs=runs
+            )
+            steps = float(result.mean_length.sum()) * runs
+            evaluation_s = (time.perf_counter() - started) / max(steps, 1.0)
+    return Probe(step_s, early, evaluation_s)
 
 
-def estimate(jobs: list[Job], folders: list[Path] = ()) -> list[Estimate]:
+def final_cost(cfg, probe: Probe, engine: str, length: float, tied: int = 1) -> float:
+    """Seconds of a run's final evaluation: every snapshot of every seed from the start
+    states, then the global evaluation of the best, or with smc of each of ``tied`` tied
+    snapshots (up to 10: a run whose estimates never leave 0 ties at every snapshot). A
+    statistical episode is taken to be as long as a training episode."""
+    snapshots = -(-cfg.episodes // cfg.snapshot_every)
+    if engine == "exact":
+        return (snapshots * cfg.seeds + 1) * probe.evaluation_s
+    track = load_track(cfg.map)
+    runs = dsmc.sample_size(0.05, 0.05, 1.0)  # the final evaluation's: dsmc.evaluate's defaults
+    episodes = snapshots * cfg.seeds * len(track.start_cells) + min(tied, snapshots) * len(track.free_cells)
+    return episodes * runs * length * probe.evaluation_s
+
+
+def estimate(jobs: list[Job], folders: list[Path] = (), engine: str = "exact") -> list[Estimate]:
     """Seconds per job on this machine: environment steps (episodes x episode length) x
-    the probe's seconds per step, plus the final evaluation (snapshots x seeds exact
-    evaluations). The episode length is the mean of finished runs of the same map, noise,
-    learner and method in ``folders`` (and in the repository's results/reproduction), with
-    a range of 0.67-1.5 times it; with none, the likely figure is the geometric mean of the
-    early length (low) and max_steps (high)."""
+    the probe's seconds per step, plus the final evaluation with ``engine`` (``final_cost``;
+    with smc one global evaluation is likely, 10 the most).
+    The episode length is the mean of finished runs of the same map, noise, learner and
+    method in ``folders`` (and in the repository's results/reproduction), with a range of
+    0.67-1.5 times it; with none, the likely figure is the geometric mean of the early
+    length (low) and max_steps (high)."""
     lengths = finished_lengths([*folders, CALIBRATION])
     out = []
     for job in jobs:
         cfg = job.config
         block = cfg.stage.block  # two blocks with their stages
         stage = dataclasses.replace(cfg.stage, W=block, U=block)
-        probe = dataclasses.replace(cfg, episodes=2 * block, stage=stage, snapshot_every=block)
-        step_s, early, evaluation = _probe(probe)
-        snapshots = -(-cfg.episodes // cfg.snapshot_every)
-        final = snapshots * cfg.seeds * evaluation
-        steps = lambda length, cfg=cfg, step_s=step_s, final=final: cfg.episodes * length * step_s + final
+        probe = _probe(
+            dataclasses.replace(cfg, episodes=2 * block, stage=stage, snapshot_every=block), engine
+        )
+        cost = lambda length, tied=1, cfg=cfg, probe=probe: (
+            cfg.episodes * length * probe.step_s + final_cost(cfg, probe, engine, length, tied)
+        )
         known = lengths.get((cfg.map, float(cfg.noise), cfg.learner, cfg.stage.method))
         if known is not None:
-            out.append(Estimate(steps(0.67 * known), steps(known), steps(1.5 * known), "finished runs"))
+            out.append(Estimate(cost(0.67 * known), cost(known), cost(1.5 * known, 10), "finished runs"))
         else:
-            likely = (early * cfg.max_steps) ** 0.5
-            out.append(Estimate(steps(early), steps(likely), steps(cfg.max_steps), "uncalibrated"))
+            likely = (probe.early_length * cfg.max_steps) ** 0.5
+            out.append(
+                Estimate(cost(probe.early_length), cost(likely), cost(cfg.max_steps, 10), "uncalibrated")
+            )
     return out
 
 

@@ -116,7 +116,7 @@ def main(argv=None) -> int:
         space = [space_memory(j, args.final_eval) for j in jobs]
         check_memory(jobs, memory, space)
         if args.dry_run:
-            print_estimate(jobs, estimate(jobs, [args.out]), memory, space)
+            print_estimate(jobs, estimate(jobs, [args.out], args.final_eval), memory, space)
             return 0
         check_out(args.out)
         with FolderLock(args.out):

@@ -5,8 +5,11 @@ cluster; every executor uses the same folders and skip / resume rules."""
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import multiprocessing
+import multiprocessing.managers
 import os
+import signal
 import socket
 import sys
 from pathlib import Path
@@ -15,6 +18,7 @@ import jax
 
 from experiments.sweep.errors import SweepError
 from experiments.sweep.presets import Job
+from experiments.sweep.progress import LiveDisplay, PlainDisplay, QueueDisplay, forward_events
 
 
 def check_ray_address(address: str) -> None:
@@ -65,11 +69,16 @@ def _die_with_parent(parent: int) -> None:
     (even by SIGKILL), so that no worker writes into a folder a resumed sweep has locked."""
     if sys.platform.startswith("linux"):
         import ctypes
-        import signal
 
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
     if os.getppid() != parent:  # the parent died before prctl took effect
         os._exit(1)
+
+
+def _quiet_child(parent: int) -> None:
+    """The events' manager: Ctrl-C is the sweep's to handle, and it dies with the sweep."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _die_with_parent(parent)
 
 
 def default_jobs(n_runs: int) -> int:
@@ -82,30 +91,58 @@ def default_jobs(n_runs: int) -> int:
 
 
 class LocalExecutor:
-    """The runs in this process (``n_jobs`` 1) or in a pool of ``n_jobs`` processes."""
+    """The runs in this process (``n_jobs`` 1) or in a pool of ``n_jobs`` processes; on a
+    terminal a live bar per run (drawn by this process), off one plain lines."""
 
-    def __init__(self, n_jobs: int):
+    def __init__(self, n_jobs: int, live: bool | None = None):
         self.n_jobs = n_jobs
+        self.live = sys.stderr.isatty() if live is None else live
 
     def map(self, run_job, jobs: list[Job], out: Path, final_eval: str) -> list[dict]:
         labels = [f"[{k + 1}/{len(jobs)}] {job.agent} @ {job.map}" for k, job in enumerate(jobs)]
         n_jobs = min(self.n_jobs, len(jobs))
-        if n_jobs <= 1:
-            return [run_job(job, out, final_eval, label) for job, label in zip(jobs, labels, strict=True)]
+        with LiveDisplay() if self.live else contextlib.nullcontext(PlainDisplay()) as display:
+            if n_jobs <= 1:
+                return [
+                    run_job(job, out, final_eval, label, display)
+                    for job, label in zip(jobs, labels, strict=True)
+                ]
+            return self._pool(run_job, jobs, labels, out, final_eval, display, n_jobs)
+
+    def _pool(self, run_job, jobs, labels, out, final_eval, display, n_jobs) -> list[dict]:
         context = multiprocessing.get_context("spawn")  # JAX holds threads: no fork
-        pool = concurrent.futures.ProcessPoolExecutor(
-            max_workers=n_jobs, mp_context=context, initializer=_die_with_parent, initargs=(os.getpid(),)
-        )
-        futures = [
-            pool.submit(run_job, job, out, final_eval, label) for job, label in zip(jobs, labels, strict=True)
-        ]
-        try:
-            rows = [f.result() for f in futures]
-        except BaseException:  # an error or Ctrl-C: stop the other runs now (they resume later)
-            workers = list(getattr(pool, "_processes", {}).values())
-            pool.shutdown(wait=False, cancel_futures=True)
-            for worker in workers:
-                worker.terminate()
-            raise
-        pool.shutdown()
-        return rows
+        with _forwarded(display, context) if self.live else contextlib.nullcontext() as worker_display:
+            pool = concurrent.futures.ProcessPoolExecutor(
+                max_workers=n_jobs, mp_context=context, initializer=_die_with_parent, initargs=(os.getpid(),)
+            )
+            futures = [  # a worker without a display prints its own plain lines
+                pool.submit(run_job, job, out, final_eval, label, worker_display)
+                for job, label in zip(jobs, labels, strict=True)
+            ]
+            try:
+                rows = [f.result() for f in futures]
+            except BaseException:  # an error or Ctrl-C: stop the other runs now (they resume later)
+                workers = list(getattr(pool, "_processes", {}).values())
+                pool.shutdown(wait=False, cancel_futures=True)
+                for worker in workers:
+                    worker.terminate()
+                raise
+            pool.shutdown()
+            return rows
+
+
+@contextlib.contextmanager
+def _forwarded(display, context):
+    """A display for pool workers whose events ``display`` shows in this process: their
+    queue lives in a manager process (Ctrl-C is the sweep's; it dies with the sweep)."""
+    manager = multiprocessing.managers.SyncManager(ctx=context)
+    manager.start(_quiet_child, (os.getpid(),))
+    queue = manager.Queue()
+    forwarder = forward_events(queue, display)
+    try:
+        yield QueueDisplay(queue)
+    finally:
+        with contextlib.suppress(OSError, EOFError):  # the manager may be gone already
+            queue.put(None)
+        forwarder.join(timeout=5)
+        manager.shutdown()

@@ -1,36 +1,191 @@
-"""Progress of a run: a live line on a terminal, plain lines off one, always the run's log."""
+"""Progress of a run: a live bar per run on a terminal (rich), plain lines off one, and
+always the run's log.
+
+A run reports through its ``Progress``, which writes the log and hands each event to a
+display: ``PlainDisplay`` prints lines (off a terminal: nohup, a pipe, CI), ``LiveDisplay``
+draws one rich bar per run, ``QueueDisplay`` sends the events of a pool worker to the
+sweep's process, whose ``forward_events`` thread draws them, so that several runs share one
+terminal without garbling it.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import sys
+import threading
 import time
 from pathlib import Path
 
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, TextColumn
+from rich.progress import Progress as RichProgress
+from rich.table import Column
+
+
+@dataclasses.dataclass(frozen=True)
+class CallStats:
+    """What one training call reports (seed means at its last block): the useful share of
+    its seed-steps, E(J_O) and psi (None before the first stage), the pseudo frontier at
+    its last U-stage (min / 10th percentile / median distance; None where it ran none), the
+    mean loss and the largest |Q|."""
+
+    useful: float
+    e_orig: float | None
+    psi: float | None
+    frontier: tuple[float, float, float] | None
+    loss: float
+    q_abs_max: float
+
+    def line(self) -> str:
+        """The plain line's note (the log's format)."""
+        note = f"useful {self.useful:.2f}"
+        if self.e_orig is not None:
+            note += f" E(J_O) {self.e_orig:.3f} psi {self.psi:.2f}"
+        if self.frontier is not None:
+            note += " pseudo frontier {:.0f}/{:.0f}/{:.0f}".format(*self.frontier)
+        return note + f" loss {self.loss:.3g} max|Q| {self.q_abs_max:.3g}"
+
+
+@dataclasses.dataclass(frozen=True)
+class PhaseEvent:
+    """A phase of a run began, or something happened to it (one line)."""
+
+    label: str
+    text: str
+
+
+@dataclasses.dataclass(frozen=True)
+class CallEvent:
+    """A run finished a call: ``done`` of ``total`` episodes (``first`` when this process
+    began), the estimated seconds left (NaN before a rate is known)."""
+
+    label: str
+    done: int
+    first: int
+    total: int
+    eta_s: float
+    stats: CallStats
+
+
+def _eta(seconds: float) -> str:
+    if seconds != seconds:  # NaN
+        return "-:--:--"
+    minutes, secs = divmod(int(seconds), 60)
+    return f"{minutes // 60}:{minutes % 60:02d}:{secs:02d}"
+
+
+class PlainDisplay:
+    """One line per event on stderr: a call's line carries a timestamp."""
+
+    def show(self, event: PhaseEvent | CallEvent) -> None:
+        if isinstance(event, PhaseEvent):
+            line = f"{event.label}: {event.text}"
+        else:
+            line = (
+                f"{time.strftime('%H:%M:%S')} {event.label}: {event.done}/{event.total} episodes "
+                f"{event.stats.line()} ETA {event.eta_s:.0f}s"
+            )
+        print(line, file=sys.stderr, flush=True)
+
+
+class LiveDisplay:
+    """A rich bar per run (episodes, ETA, E(J_O), psi, the last pseudo frontier, the phase);
+    phase lines print above the bars. A context manager: the bars live inside it."""
+
+    def __init__(self, console: Console | None = None):
+        fixed = lambda width: Column(no_wrap=True, min_width=width)  # episodes and the ETA are never cut
+        self.bars = RichProgress(
+            TextColumn("{task.description}", table_column=Column(no_wrap=True, overflow="ellipsis")),
+            BarColumn(bar_width=16),
+            MofNCompleteColumn(table_column=fixed(13)),
+            TextColumn("ETA {task.fields[eta]}", table_column=fixed(12)),
+            TextColumn("{task.fields[stats]}", table_column=Column(no_wrap=True, overflow="ellipsis")),
+            console=console or Console(file=sys.stderr),
+            refresh_per_second=2,
+        )
+        self.tasks: dict[str, int] = {}
+        self.frontier: dict[str, tuple[float, float, float]] = {}
+
+    def __enter__(self) -> LiveDisplay:
+        self.bars.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.bars.stop()
+
+    def _task(self, label: str, total: int | None = None, done: int = 0) -> int:
+        if label not in self.tasks:
+            self.tasks[label] = self.bars.add_task(label, total=total, completed=done, eta="", stats="")
+        return self.tasks[label]
+
+    def show(self, event: PhaseEvent | CallEvent) -> None:
+        if isinstance(event, PhaseEvent):
+            self.bars.console.print(f"{event.label}: {event.text}", highlight=False)
+            if event.label in self.tasks:  # a phase after training (the final evaluation)
+                self.bars.update(self.tasks[event.label], stats=event.text)
+            return
+        stats = event.stats
+        if stats.frontier is not None:
+            self.frontier[event.label] = stats.frontier
+        shown = []
+        if stats.e_orig is not None:
+            shown.append(f"E(J_O) {stats.e_orig:.3f} psi {stats.psi:.2f}")
+        if event.label in self.frontier:
+            shown.append("frontier {:.0f}/{:.0f}/{:.0f}".format(*self.frontier[event.label]))
+        task = self._task(event.label, event.total, event.first)
+        self.bars.update(
+            task, total=event.total, completed=event.done, eta=_eta(event.eta_s), stats="  ".join(shown)
+        )
+
+
+class QueueDisplay:
+    """A pool worker's display: its events go to the sweep's process (``forward_events``)."""
+
+    def __init__(self, queue):
+        self.queue = queue
+
+    def show(self, event: PhaseEvent | CallEvent) -> None:
+        self.queue.put(event)
+
+
+def forward_events(queue, display) -> threading.Thread:
+    """Start a thread that shows the events of ``queue`` on ``display`` until it gets None."""
+
+    def drain():
+        try:
+            while (event := queue.get()) is not None:
+                display.show(event)
+        except (OSError, EOFError):  # the manager stopped (Ctrl-C): the sweep is ending
+            return
+
+    thread = threading.Thread(target=drain, daemon=True)
+    thread.start()
+    return thread
+
 
 class Progress:
-    """A live line per run on a terminal; off a terminal (nohup, a pipe) one plain line per
-    finished call and per phase; always the run's log."""
+    """A run's progress: every event into its log, and onto ``display`` (plain lines when
+    none is given)."""
 
-    def __init__(self, log: Path, label: str, total: int):
+    def __init__(self, log: Path, label: str, total: int, display=None):
         self.log, self.label, self.total = log, label, total
-        self.tty = sys.stderr.isatty()
+        self.display = display or PlainDisplay()
         self.start = time.perf_counter()
 
-    def log_line(self, line: str) -> None:
-        """A phase or event: into the log, and onto the terminal on its own line."""
+    def _write(self, line: str) -> None:
         with open(self.log, "a") as f:
-            f.write(f"{time.strftime('%H:%M:%S')} {self.label}: {line}\n")
-        clear = "\r\033[K" if self.tty else ""
-        print(f"{clear}{self.label}: {line}", file=sys.stderr, flush=True)
+            f.write(f"{time.strftime('%H:%M:%S')} {line}\n")
 
-    def update(self, done: int, first_done: int, note: str) -> None:
+    def log_line(self, line: str) -> None:
+        """A phase or event: into the log, and onto the display."""
+        self._write(f"{self.label}: {line}")
+        self.display.show(PhaseEvent(self.label, line))
+
+    def update(self, done: int, first_done: int, stats: CallStats) -> None:
+        """A call finished: ``done`` episodes of the run (``first_done`` when this process
+        began, so that the ETA is this process's rate)."""
         elapsed = time.perf_counter() - self.start
         rate = (done - first_done) / elapsed if elapsed > 0 and done > first_done else 0.0
         eta = (self.total - done) / rate if rate else float("nan")
-        line = f"{self.label}: {done}/{self.total} episodes {note} ETA {eta:.0f}s"
-        with open(self.log, "a") as f:
-            f.write(f"{time.strftime('%H:%M:%S')} {line}\n")
-        if self.tty:
-            print(f"\r\033[K{line}", end="" if done < self.total else "\n", file=sys.stderr, flush=True)
-        else:
-            print(f"{time.strftime('%H:%M:%S')} {line}", file=sys.stderr, flush=True)
+        self._write(f"{self.label}: {done}/{self.total} episodes {stats.line()} ETA {eta:.0f}s")
+        self.display.show(CallEvent(self.label, done, first_done, self.total, eta, stats))

@@ -19,7 +19,7 @@ from experiments.sweep.budget import physical_memory
 from experiments.sweep.errors import SweepError
 from experiments.sweep.folder import RunFolder
 from experiments.sweep.presets import Job, job_record
-from experiments.sweep.progress import Progress
+from experiments.sweep.progress import CallStats, Progress
 
 
 def prepare(folder: RunFolder, job: Job) -> None:
@@ -46,21 +46,24 @@ def prepare(folder: RunFolder, job: Job) -> None:
     folder.write_config(wanted)
 
 
-def call_note(result: CallResult) -> str:
-    """The progress line's note of one call: useful fraction, E(J_O) and psi, the pseudo
-    frontier, loss and max |Q|."""
-    records, note = result.records, f"useful {result.useful_fraction:.2f}"
+def call_stats(result: CallResult) -> CallStats:
+    """What one call reports on the progress line: useful fraction, E(J_O) and psi, the
+    pseudo frontier of its last U-stage, loss and max |Q|."""
+    records, e_orig, psi, frontier = result.records, None, None, None
     if "e_orig" in records and np.isfinite(records["psi"][-1]).all():
-        note += f" E(J_O) {records['e_orig'][-1].mean():.3f} psi {records['psi'][-1].mean():.2f}"
-    frontier = result.selections.get("frontier_pseudo")  # [selections, S, 3]
-    if frontier is not None and len(frontier) and np.isfinite(frontier[-1]).any():
-        low, p10, median = np.nanmin(frontier[-1], 0)  # min / 10th pct / median
-        note += f" pseudo frontier {low:.0f}/{p10:.0f}/{median:.0f}"
-    return note + f" loss {records['loss'].mean():.3g} max|Q| {records['q_abs_max'].max():.3g}"
+        e_orig, psi = float(records["e_orig"][-1].mean()), float(records["psi"][-1].mean())
+    pseudo = result.selections.get("frontier_pseudo")  # [selections, S, 3]
+    if pseudo is not None and len(pseudo) and np.isfinite(pseudo[-1]).any():
+        frontier = tuple(float(x) for x in np.nanmin(pseudo[-1], 0))  # min / 10th pct / median
+    return CallStats(
+        result.useful_fraction, e_orig, psi, frontier, float(records["loss"].mean()),
+        float(records["q_abs_max"].max()),
+    )  # fmt: skip
 
 
-def run_job(job: Job, out: Path, final_eval: str = "exact", label: str = "") -> dict:
-    """Train, evaluate and summarise one job into ``out`` / its slug; a finished run's
+def run_job(job: Job, out: Path, final_eval: str = "exact", label: str = "", display=None) -> dict:
+    """Train, evaluate and summarise one job into ``out`` / its slug, its progress on
+    ``display`` (``experiments.sweep.progress``; plain lines by default); a finished run's
     summary is returned as it is."""
     folder = RunFolder(out, job.slug)
     if (summary := folder.summary()) is not None:
@@ -86,7 +89,7 @@ def run_job(job: Job, out: Path, final_eval: str = "exact", label: str = "") -> 
         state = run.resume(ckpt)
         folder.check_calls(state.emitted)
     done = state.emitted
-    progress = Progress(folder.log, label or job.slug, job.config.episodes)
+    progress = Progress(folder.log, label or job.slug, job.config.episodes, display)
     first = plan[done - 1].end if done else 0
     started = time.perf_counter()
     progress.log_line(f"training from episode {first}" if done else "training")
@@ -106,7 +109,7 @@ def run_job(job: Job, out: Path, final_eval: str = "exact", label: str = "") -> 
             ) from None
         folder.write_call(i, result)
         folder.save_checkpoint(run.checkpoint(state), marked)
-        progress.update(plan[i].end, first, call_note(result))
+        progress.update(plan[i].end, first, call_stats(result))
     n_snapshots = sum(call.snapshot for call in plan)
     progress.log_line(
         f"final evaluation ({final_eval}) of {n_snapshots} snapshots x {job.config.seeds} seeds"
