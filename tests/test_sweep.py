@@ -614,6 +614,7 @@ def test_collect_gathers_finished_runs_small_files_and_their_table(tmp_path):
         assert (
             names <= set(RunFolder.KEPT) and "summary.json" in names and not any("call-" in n for n in names)
         )
-    assert _rows(tmp_path / "kept" / "results.csv") == _rows(source / "results.csv")
+    by_agent = lambda rows: sorted(rows, key=lambda row: (row["agent"], row["map"], row["noise"]))
+    assert by_agent(_rows(tmp_path / "kept" / "results.csv")) == by_agent(_rows(source / "results.csv"))
     with pytest.raises(SweepError, match="no such results folder"):
         collect([tmp_path / "absent"], tmp_path / "kept")

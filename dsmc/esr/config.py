@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
+
 from agents.dqn import DQN, DQNConfig
 from agents.ppo import PPOConfig
 from dsmc.esr.stages import StageConfig
@@ -90,6 +92,11 @@ class RunConfig:
             collision=self.collision,
             discount=gamma,
         )
+
+    def original_cells(self, track) -> np.ndarray:
+        """The cells of the original initial states I, at rest (int32[n, 2]): every free
+        cell with ``random_start``, else the start line."""
+        return track.free_cells if self.random_start else track.start_cells
 
     @property
     def dqn_config(self) -> DQNConfig:

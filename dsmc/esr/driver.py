@@ -156,7 +156,7 @@ class Run:
         self.staged = cfg.stage.staged
         self.hooks = ESRHooks(cfg, self.env, self.env_params, self.learner) if self.staged else None
         track = self.env.track
-        self.original_pos = track.free_cells if cfg.random_start else track.start_cells
+        self.original_pos = cfg.original_cells(track)
         self.n_orig = len(self.original_pos)
         self.block = cfg.stage.block
         self.restarts = self.staged and cfg.stage.restarts

@@ -89,7 +89,7 @@ class ESRHooks:
     def __init__(self, config: RunConfig, env: Racetrack, env_params: EnvParams, learner: loop.Learner):
         self.config, self.env, self.env_params, self.learner = config, env, env_params, learner
         stage, track = config.stage, env.track
-        self.original_pos = track.free_cells if config.random_start else track.start_cells
+        self.original_pos = config.original_cells(track)
         self.n_orig = len(self.original_pos)
         self.block = stage.block  # L
         self.budget = stage.pseudo_capacity(len(track.free_cells)) if stage.restarts else 0  # B
