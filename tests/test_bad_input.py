@@ -150,3 +150,19 @@ def test_report_and_bench_explain_themselves(tmp_path):
     for bad, message in (("nope", "unknown map 'nope'"), (str(tmp_path / "x.track"), "no such track file")):
         code, err = _cli(bench_main, "env", "--map", bad)
         assert code == 2 and message in err
+
+
+def test_crash_candidates_refuses_a_folder_without_the_snapshot(tmp_path, capsys):
+    from experiments import crash_candidates
+
+    plain = Path(__file__).parent / "data" / "tiny.toml"  # DQN first
+    assert crash_candidates.main([str(plain), str(tmp_path / "run"), "300"]) == 2
+    assert "DQN (the preset's first agent) selects no pseudo initial states" in capsys.readouterr().err
+    tiny = tmp_path / "crash.toml"
+    text = plain.read_text()
+    tiny.write_text(text[: text.index("[[agents]]")] + text[text.index('[[agents]]\nname = "EIDP') :])
+    (tmp_path / "run").mkdir()
+    assert crash_candidates.main([str(tiny), str(tmp_path / "run"), "300"]) == 2
+    assert "holds no call file of episode 300" in capsys.readouterr().err
+    assert crash_candidates.main([str(tiny), str(tmp_path / "run"), "250"]) == 2
+    assert "no snapshot at episode 250" in capsys.readouterr().err
