@@ -52,30 +52,45 @@ def finished_lengths(folders: list[Path]) -> dict[tuple, float]:
 
 @dataclasses.dataclass(frozen=True)
 class Probe:
-    """What a short compiled run of a job's kind measured: seconds per environment step of
-    all seeds in training, the early episode length, and the final evaluation's unit cost
-    (``evaluation_s``): seconds of one exact evaluation of a snapshot, or seconds per
-    rollout step of a statistical one."""
+    """What a short compiled run of a job's kind measured, all seeds together: seconds per
+    environment step (the step and its gradient step) and per episode beyond its steps (the
+    reset, the records, the L-stage's share), the early episode length, and the final
+    evaluation's unit cost (``evaluation_s``): seconds of one exact evaluation of a
+    snapshot, or seconds per rollout step of a statistical one."""
 
     step_s: float
+    episode_s: float
     early_length: float
     evaluation_s: float
 
 
-@functools.lru_cache(maxsize=64)  # one training probe per kind of run in a process
-def _train_probe(probe_config) -> tuple[float, float, Run, object]:
-    """Train ``probe_config`` (two blocks with their stages) twice, the second time
-    compiled: (seconds per step of all seeds, early episode length, the run, its policy)."""
-    cfg, block = probe_config, probe_config.stage.block
-    probe = Run(probe_config)
+def _timed(config) -> tuple[float, float, float, Run, object]:
+    """Train ``config`` twice, the second time compiled: (seconds, steps per seed, episodes
+    the second took, the run, its final state)."""
+    run = Run(config)
     for _ in range(2):
-        state, started = probe.init(jax.random.key(0)), time.perf_counter()
-        results = [result for _, result in probe.calls(state)]
+        state, started = run.init(jax.random.key(0)), time.perf_counter()
+        results = [result for _, result in run.calls(state)]
         seconds = time.perf_counter() - started
-    useful = sum(r.useful_steps for r in results)
-    computed = sum(r.computed_steps for r in results)
+    steps = sum(r.computed_steps for r in results) / config.seeds
+    return seconds, steps, float(config.episodes), run, state
+
+
+@functools.lru_cache(maxsize=64)  # one training probe per kind of run in a process
+def _train_probe(probe_config) -> tuple[float, float, float, Run, object]:
+    """Train ``probe_config`` (two blocks with their stages): (seconds per step, seconds per
+    episode beyond its steps, early episode length, the run, its policy). Early episodes
+    are short (3.6 steps on hansen-bigger, 55-63 in a finished run), so a per-episode cost
+    weighs on them: the same probe with one-step episodes (``max_steps = 1``) measures it."""
+    seconds, steps, episodes, probe, state = _timed(probe_config)
+    one_step = _timed(dataclasses.replace(probe_config, max_steps=1))
+    per_one_step_episode = one_step[0] / one_step[2]  # a step and an episode's own cost
+    step_s, episode_s = seconds / steps, 0.0
+    if steps > 1.5 * episodes:  # long enough to tell the two costs apart
+        step_s = max((seconds - per_one_step_episode * episodes) / (steps - episodes), 0.1 * step_s)
+        episode_s = max(per_one_step_episode - step_s, 0.0)
     policy = probe.learner.policy(jax.tree.map(lambda x: x[0], probe.all_seeds(state).learner))
-    return seconds / (computed / cfg.seeds), useful / (cfg.seeds * 2 * block), probe, policy
+    return step_s, episode_s, steps / episodes, probe, policy
 
 
 @functools.lru_cache(maxsize=64)
@@ -83,7 +98,7 @@ def _probe(probe_config, engine: str) -> Probe:
     """The training probe and ``engine``'s evaluation of its policy, each run twice (the
     second compiled); only that engine is built (an exact evaluation cannot be on a map too
     large for it)."""
-    step_s, early, probe, policy = _train_probe(probe_config)
+    step_s, episode_s, early, probe, policy = _train_probe(probe_config)
     for _ in range(2):
         started = time.perf_counter()
         if engine == "exact":
@@ -97,7 +112,7 @@ def _probe(probe_config, engine: str) -> Probe:
             )
             steps = float(result.mean_length.sum()) * runs
             evaluation_s = (time.perf_counter() - started) / max(steps, 1.0)
-    return Probe(step_s, early, evaluation_s)
+    return Probe(step_s, episode_s, early, evaluation_s)
 
 
 def final_cost(cfg, probe: Probe, engine: str, length: float, tied: int = 1) -> float:
@@ -115,8 +130,8 @@ def final_cost(cfg, probe: Probe, engine: str, length: float, tied: int = 1) -> 
 
 
 def estimate(jobs: list[Job], folders: list[Path] = (), engine: str = "exact") -> list[Estimate]:
-    """Seconds per job on this machine: environment steps (episodes x episode length) x
-    the probe's seconds per step, plus the final evaluation with ``engine`` (``final_cost``;
+    """Seconds per job on this machine: episodes x (episode length x the probe's seconds per
+    step + its seconds per episode), plus the final evaluation with ``engine`` (``final_cost``;
     with smc one global evaluation is likely, 10 the most).
     The episode length is the mean of finished runs of the same map, noise, learner and
     method in ``folders`` (and in the repository's results/reproduction), with a range of
@@ -132,7 +147,8 @@ def estimate(jobs: list[Job], folders: list[Path] = (), engine: str = "exact") -
             dataclasses.replace(cfg, episodes=2 * block, stage=stage, snapshot_every=block), engine
         )
         cost = lambda length, tied=1, cfg=cfg, probe=probe: (
-            cfg.episodes * length * probe.step_s + final_cost(cfg, probe, engine, length, tied)
+            cfg.episodes * (length * probe.step_s + probe.episode_s)
+            + final_cost(cfg, probe, engine, length, tied)
         )
         known = lengths.get((cfg.map, float(cfg.noise), cfg.learner, cfg.stage.method))
         if known is not None:
