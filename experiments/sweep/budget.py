@@ -64,27 +64,27 @@ class Probe:
     evaluation_s: float
 
 
-def _timed(config) -> tuple[float, float, float, Run, object]:
-    """Train ``config`` twice, the second time compiled: (seconds, steps per seed, episodes
-    the second took, the run, its final state)."""
+def _timed(config) -> tuple[float, float, Run, object]:
+    """Train ``config`` twice, the second time compiled: (seconds the second took, its
+    steps per seed, the run, its final state)."""
     run = Run(config)
     for _ in range(2):
         state, started = run.init(jax.random.key(0)), time.perf_counter()
         results = [result for _, result in run.calls(state)]
         seconds = time.perf_counter() - started
     steps = sum(r.computed_steps for r in results) / config.seeds
-    return seconds, steps, float(config.episodes), run, state
+    return seconds, steps, run, state
 
 
 @functools.lru_cache(maxsize=64)  # one training probe per kind of run in a process
 def _train_probe(probe_config) -> tuple[float, float, float, Run, object]:
     """Train ``probe_config`` (two blocks with their stages): (seconds per step, seconds per
     episode beyond its steps, early episode length, the run, its policy). Early episodes
-    are short (3.6 steps on hansen-bigger, 55-63 in a finished run), so a per-episode cost
+    are far shorter than a finished run's (docs/measurements.md), so a per-episode cost
     weighs on them: the same probe with one-step episodes (``max_steps = 1``) measures it."""
-    seconds, steps, episodes, probe, state = _timed(probe_config)
-    one_step = _timed(dataclasses.replace(probe_config, max_steps=1))
-    per_one_step_episode = one_step[0] / one_step[2]  # a step and an episode's own cost
+    seconds, steps, probe, state = _timed(probe_config)
+    episodes = probe_config.episodes
+    per_one_step_episode = _timed(dataclasses.replace(probe_config, max_steps=1))[0] / episodes
     step_s, episode_s = seconds / steps, 0.0
     if steps > 1.5 * episodes:  # long enough to tell the two costs apart
         step_s = max((seconds - per_one_step_episode * episodes) / (steps - episodes), 0.1 * step_s)
