@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import dsmc
+from dsmc.esr import seed_policy
 
 CURVE_NAMES = (
     "episode", "mean_return", "e_orig", "psi", "pseudo_share", "frontier_episode", "frontier_pseudo",
@@ -196,7 +197,7 @@ def final_evaluation(
     healthy = [s for s in range(cfg.seeds) if s not in set(diverged_seeds)]
     if not healthy:
         raise ValueError(f"every seed of {folder.slug} diverged: no snapshot to evaluate")
-    template = run.learner.policy(jax.tree.map(lambda x: x[0], all_seeds.learner))
+    template = seed_policy(run.learner, all_seeds.learner, 0)
     curves, pseudo_count, (useful, computed) = read_curves(run, folder)
     scores, key = score_snapshots(run, folder, template, healthy, engine, jax.random.key(1), progress)
     tied = best_snapshot(scores, cfg.stage.prop, engine)

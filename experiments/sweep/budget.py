@@ -12,7 +12,7 @@ from pathlib import Path
 import jax
 
 import dsmc
-from dsmc.esr import Run
+from dsmc.esr import Run, seed_policy
 from dsmc.smc import DEFAULT_CHUNK
 from experiments.sweep.errors import SweepError
 from experiments.sweep.folder import SweepFolder
@@ -89,7 +89,7 @@ def _train_probe(probe_config) -> tuple[float, float, float, Run, object]:
     if steps > 1.5 * episodes:  # long enough to tell the two costs apart
         step_s = max((seconds - per_one_step_episode * episodes) / (steps - episodes), 0.1 * step_s)
         episode_s = max(per_one_step_episode - step_s, 0.0)
-    policy = probe.learner.policy(jax.tree.map(lambda x: x[0], probe.all_seeds(state).learner))
+    policy = seed_policy(probe.learner, probe.all_seeds(state).learner, 0)
     return step_s, episode_s, steps / episodes, probe, policy
 
 

@@ -36,13 +36,21 @@ class CallStats:
     loss: float
     q_abs_max: float
 
+    def stage_text(self) -> str:
+        """E(J_O) and psi ('' before the first stage)."""
+        return "" if self.e_orig is None else f"E(J_O) {self.e_orig:.3f} psi {self.psi:.2f}"
+
+    @staticmethod
+    def frontier_text(frontier: tuple[float, float, float]) -> str:
+        return "frontier {:.0f}/{:.0f}/{:.0f}".format(*frontier)
+
     def line(self) -> str:
         """The plain line's note (the log's format)."""
         note = f"useful {self.useful:.2f}"
         if self.e_orig is not None:
-            note += f" E(J_O) {self.e_orig:.3f} psi {self.psi:.2f}"
+            note += f" {self.stage_text()}"
         if self.frontier is not None:
-            note += " pseudo frontier {:.0f}/{:.0f}/{:.0f}".format(*self.frontier)
+            note += f" pseudo {self.frontier_text(self.frontier)}"
         return note + f" loss {self.loss:.3g} max|Q| {self.q_abs_max:.3g}"
 
 
@@ -127,11 +135,9 @@ class LiveDisplay:
         stats = event.stats
         if stats.frontier is not None:
             self.frontier[event.label] = stats.frontier
-        shown = []
-        if stats.e_orig is not None:
-            shown.append(f"E(J_O) {stats.e_orig:.3f} psi {stats.psi:.2f}")
+        shown = [stats.stage_text()] if stats.e_orig is not None else []
         if event.label in self.frontier:
-            shown.append("frontier {:.0f}/{:.0f}/{:.0f}".format(*self.frontier[event.label]))
+            shown.append(CallStats.frontier_text(self.frontier[event.label]))
         task = self._task(event.label, event.total, event.first)
         self.bars.update(
             task, total=event.total, completed=event.done, eta=_eta(event.eta_s), stats="  ".join(shown)
