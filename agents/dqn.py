@@ -91,6 +91,13 @@ class DQNState:
     metrics: LearnerMetrics  # since the last reset_metrics (one jitted call of a run)
 
 
+def replay_capacity(config: DQNConfig, total_episodes: int, max_steps: int) -> int:
+    """Transitions the replay holds: ``config.capacity`` (the thesis's 10^8 when unset), no
+    more than the run can produce (episodes x max_steps), at least a batch."""
+    most = total_episodes * int(max_steps)
+    return max(min(config.capacity or MAX_CAPACITY, most), config.batch_size)
+
+
 def td_loss(apply_fn, params, target_params, obs, action, reward, next_obs, terminal, weight, gamma):
     """The weighted squared TD error of Algorithm 2 line 11 / Algorithm 3 line 13 and the
     TD errors: y = r + gamma max_a' Q_target(s', a') (y = r when terminal)."""
@@ -122,8 +129,7 @@ class DQN:
         # the int8 bound: a position lies in [0, side) and a velocity within +-max_speed; the
         # margin keeps pos + vel (the next position rebuilt before its collision check) in range
         self.state_dtype = jnp.int8 if max(height, width) + env.max_speed + 2 < 127 else jnp.int16
-        most = total_episodes * int(env_params.max_steps)  # every transition the run can produce
-        self.capacity = max(min(config.capacity or MAX_CAPACITY, most), config.batch_size)
+        self.capacity = replay_capacity(config, total_episodes, env_params.max_steps)
 
     @property
     def replay_bytes(self) -> float:

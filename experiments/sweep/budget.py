@@ -10,8 +10,10 @@ import time
 from pathlib import Path
 
 import jax
+import numpy as np
 
 import dsmc
+from agents.dqn import replay_capacity
 from dsmc.esr import Run, seed_policy
 from dsmc.smc import DEFAULT_CHUNK
 from experiments.sweep.errors import SweepError
@@ -36,15 +38,17 @@ CALIBRATION = Path(__file__).resolve().parents[2] / "results" / "reproduction"  
 
 def finished_lengths(folders: list[Path]) -> dict[tuple, float]:
     """Mean episode length (environment steps per episode) of finished runs in ``folders``,
-    per (map, noise, learner, method): what a run of the same kind will take."""
+    per (map, noise, learner, method): what a run of the same kind will take; and per
+    (map, noise), over every kind: the next best guess for a kind not run yet."""
     lengths: dict[tuple, list[float]] = {}
     for folder in folders:
         sweep = SweepFolder(folder)
         for name in sweep.finished():
             try:
                 row = sweep.run(name).summary()["row"]
-                key = (row["map"], float(row["noise"]), row["learner"], row["method"])
-                lengths.setdefault(key, []).append(float(row["mean_episode_length"]))
+                task, length = (row["map"], float(row["noise"])), float(row["mean_episode_length"])
+                for key in (task, (*task, row["learner"], row["method"])):
+                    lengths.setdefault(key, []).append(length)
             except (SweepError, ValueError, KeyError):
                 continue  # an older or unreadable summary: no calibration from it
     return {k: sum(v) / len(v) for k, v in lengths.items()}
@@ -54,51 +58,103 @@ def finished_lengths(folders: list[Path]) -> dict[tuple, float]:
 class Probe:
     """What a short compiled run of a job's kind measured, all seeds together: seconds per
     environment step (the step and its gradient step) and per episode beyond its steps (the
-    reset, the records, the L-stage's share), the early episode length, and the final
+    reset, the records), seconds of one seed's L-stage and U-stage (``l_stage_s``,
+    ``u_stage_s``; 0 where the run has none), the probe's last episode length, and the final
     evaluation's unit cost (``evaluation_s``): seconds of one exact evaluation of a
     snapshot, or seconds per rollout step of a statistical one."""
 
     step_s: float
     episode_s: float
-    early_length: float
+    l_stage_s: float
+    u_stage_s: float
+    probe_length: float
     evaluation_s: float
 
 
-def _timed(config) -> tuple[float, float, Run, object]:
-    """Train ``config`` twice, the second time compiled: (seconds the second took, its
-    steps per seed, the run, its final state)."""
-    run = Run(config)
-    for _ in range(2):
-        state, started = run.init(jax.random.key(0)), time.perf_counter()
-        results = [result for _, result in run.calls(state)]
-        seconds = time.perf_counter() - started
-    steps = sum(r.computed_steps for r in results) / config.seeds
-    return seconds, steps, run, state
+def stage_counts(cfg) -> tuple[int, int]:
+    """(L-stages, U-stages) of one seed of ``cfg`` (``dsmc.esr.hooks.ESRHooks.on_boundary``'s
+    schedule): the L-stage at every e = W + bL <= episodes, the U-stage at every W + jU <
+    episodes."""
+    stage = cfg.stage
+    if not stage.staged or cfg.episodes < stage.W:
+        return 0, 0
+    n_l = (cfg.episodes - stage.W) // stage.block + 1
+    n_u = -(-(cfg.episodes - stage.W) // stage.U) if stage.restarts else 0
+    return n_l, n_u
+
+
+def _stage_seconds(run: Run, state) -> tuple[float, float]:
+    """Seconds of one seed's L-stage and U-stage on seed 0 of ``state`` (each jitted, the
+    fastest of three compiled calls); 0 where the run has none."""
+    if run.hooks is None:
+        return 0.0, 0.0
+    row = jax.tree.map(lambda x: x[0], run.all_seeds(state))
+    episode = jax.numpy.int32(run.config.stage.W)
+
+    def seconds(stage) -> float:
+        call = jax.jit(lambda learner, esr, starts, key: stage(learner, esr, starts, key, episode))
+        times = []
+        for i in range(4):  # the first compiles
+            started = time.perf_counter()
+            jax.block_until_ready(call(row.learner, row.hook_state, row.starts, jax.random.key(i)))
+            times.append(time.perf_counter() - started)
+        return min(times[1:])
+
+    return seconds(run.hooks.l_stage), seconds(run.hooks.u_stage) if run.restarts else 0.0
+
+
+PROBE_EPISODES = 3000  # enough for epsilon to decay and episodes to grow several-fold
+
+
+def probe_config(cfg):
+    """The training probe of ``cfg``'s kind: the same run cut to blocks of L episodes (5 to
+    PROBE_EPISODES / L of them, no more than the run has), a snapshot each block, its one
+    U-stage at W = L, and the run's replay capacity (sampling from a buffer of 10^7
+    transitions costs more per step than from the probe's own 3 x 10^5)."""
+    block = cfg.stage.block
+    blocks = max(5, min(PROBE_EPISODES // block, cfg.episodes // block))
+    stage = dataclasses.replace(cfg.stage, W=block, U=(blocks - 1) * block)
+    dqn = dataclasses.replace(cfg.dqn, capacity=replay_capacity(cfg.dqn, cfg.episodes, cfg.max_steps))
+    return dataclasses.replace(cfg, episodes=blocks * block, stage=stage, snapshot_every=block, dqn=dqn)
 
 
 @functools.lru_cache(maxsize=64)  # one training probe per kind of run in a process
-def _train_probe(probe_config) -> tuple[float, float, float, Run, object]:
-    """Train ``probe_config`` (two blocks with their stages): (seconds per step, seconds per
-    episode beyond its steps, early episode length, the run, its policy). Early episodes
-    are far shorter than a finished run's (docs/measurements.md), so a per-episode cost
-    weighs on them: the same probe with one-step episodes (``max_steps = 1``) measures it."""
-    seconds, steps, probe, state = _timed(probe_config)
-    episodes = probe_config.episodes
-    per_one_step_episode = _timed(dataclasses.replace(probe_config, max_steps=1))[0] / episodes
-    step_s, episode_s = seconds / steps, 0.0
-    if steps > 1.5 * episodes:  # long enough to tell the two costs apart
-        step_s = max((seconds - per_one_step_episode * episodes) / (steps - episodes), 0.1 * step_s)
-        episode_s = max(per_one_step_episode - step_s, 0.0)
-    policy = seed_policy(probe.learner, probe.all_seeds(state).learner, 0)
-    return step_s, episode_s, steps / episodes, probe, policy
+def _train_probe(config) -> tuple[float, float, float, float, float, Run, object]:
+    """Train ``config`` (``probe_config``) once, timing each block: (seconds per step,
+    seconds per episode beyond its steps, of one seed's L-stage, of its U-stage, the last
+    blocks' episode length, the run, its policy). The stages are timed on their own and
+    taken out of each block's time; the blocks' episodes grow from about 3.5 steps to tens
+    as epsilon decays, and a line fitted to their (steps, seconds) separates the cost per
+    step from the cost per episode (a run's episodes are longer than any probe's:
+    docs/measurements.md). The first two blocks (compilation, the U-stage) are left out, and
+    so is a block that took more than twice the median seconds per step: when a seed
+    finishes first, the batch of the others compiles anew (once per run)."""
+    run, seeds, block = Run(config), config.seeds, config.stage.block
+    state = run.init(jax.random.key(0))
+    steps, seconds, started = [], [], time.perf_counter()
+    for _, result in run.calls(state):
+        steps.append(result.computed_steps / seeds)
+        seconds.append(time.perf_counter() - started)
+        started = time.perf_counter()
+    l_stage_s, u_stage_s = _stage_seconds(run, state)
+    x = np.asarray(steps[2:])
+    y = np.asarray(seconds[2:]) - (seeds * l_stage_s if run.staged else 0.0)
+    kept = y / x <= 2 * np.median(y / x)
+    x, y = x[kept], y[kept]
+    step_s, block_s = np.polyfit(x, y, 1) if np.ptp(x) > 0.2 * x.mean() else (y.sum() / x.sum(), 0.0)
+    if step_s <= 0:  # no growth to fit a slope to: all of it per step
+        step_s, block_s = y.sum() / x.sum(), 0.0
+    policy = seed_policy(run.learner, run.all_seeds(state).learner, 0)
+    length = float(x[-2:].mean()) / block
+    return float(step_s), max(float(block_s), 0.0) / block, l_stage_s, u_stage_s, length, run, policy
 
 
 @functools.lru_cache(maxsize=64)
-def _probe(probe_config, engine: str) -> Probe:
+def _probe(config, engine: str) -> Probe:
     """The training probe and ``engine``'s evaluation of its policy, each run twice (the
     second compiled); only that engine is built (an exact evaluation cannot be on a map too
     large for it)."""
-    step_s, episode_s, early, probe, policy = _train_probe(probe_config)
+    step_s, episode_s, l_stage_s, u_stage_s, length, probe, policy = _train_probe(config)
     for _ in range(2):
         started = time.perf_counter()
         if engine == "exact":
@@ -112,7 +168,7 @@ def _probe(probe_config, engine: str) -> Probe:
             )
             steps = float(result.mean_length.sum()) * runs
             evaluation_s = (time.perf_counter() - started) / max(steps, 1.0)
-    return Probe(step_s, episode_s, early, evaluation_s)
+    return Probe(step_s, episode_s, l_stage_s, u_stage_s, length, evaluation_s)
 
 
 def final_cost(cfg, probe: Probe, engine: str, length: float, tied: int = 1) -> float:
@@ -131,32 +187,35 @@ def final_cost(cfg, probe: Probe, engine: str, length: float, tied: int = 1) -> 
 
 def estimate(jobs: list[Job], folders: list[Path] = (), engine: str = "exact") -> list[Estimate]:
     """Seconds per job on this machine: episodes x (episode length x the probe's seconds per
-    step + its seconds per episode), plus the final evaluation with ``engine`` (``final_cost``;
+    step + its seconds per episode), plus each seed's L- and U-stages (``stage_counts``) at
+    the probe's cost of one, plus the final evaluation with ``engine`` (``final_cost``;
     with smc one global evaluation is likely, 10 the most).
     The episode length is the mean of finished runs of the same map, noise, learner and
     method in ``folders`` (and in the repository's results/reproduction), with a range of
-    0.67-1.5 times it; with none, the likely figure is the geometric mean of the early
-    length (low) and max_steps (high)."""
+    0.67-1.5 times it; with none of that kind, of any kind on the same map and noise; with
+    none, the likely figure is the geometric mean of the probe's length (low) and max_steps
+    (high)."""
     lengths = finished_lengths([*folders, CALIBRATION])
     out = []
     for job in jobs:
         cfg = job.config
-        block = cfg.stage.block  # two blocks with their stages
-        stage = dataclasses.replace(cfg.stage, W=block, U=block)
-        probe = _probe(
-            dataclasses.replace(cfg, episodes=2 * block, stage=stage, snapshot_every=block), engine
-        )
-        cost = lambda length, tied=1, cfg=cfg, probe=probe: (
+        probe = _probe(probe_config(cfg), engine)
+        n_l, n_u = stage_counts(cfg)
+        cost = lambda length, tied=1, cfg=cfg, probe=probe, n_l=n_l, n_u=n_u: (
             cfg.episodes * (length * probe.step_s + probe.episode_s)
+            + cfg.seeds * (n_l * probe.l_stage_s + n_u * probe.u_stage_s)
             + final_cost(cfg, probe, engine, length, tied)
         )
-        known = lengths.get((cfg.map, float(cfg.noise), cfg.learner, cfg.stage.method))
+        task = (cfg.map, float(cfg.noise))
+        kind, known = "finished runs", lengths.get((*task, cfg.learner, cfg.stage.method))
+        if known is None:
+            kind, known = "finished runs of the map", lengths.get(task)
         if known is not None:
-            out.append(Estimate(cost(0.67 * known), cost(known), cost(1.5 * known, 10), "finished runs"))
+            out.append(Estimate(cost(0.67 * known), cost(known), cost(1.5 * known, 10), kind))
         else:
-            likely = (probe.early_length * cfg.max_steps) ** 0.5
+            likely = (probe.probe_length * cfg.max_steps) ** 0.5
             out.append(
-                Estimate(cost(probe.early_length), cost(likely), cost(cfg.max_steps, 10), "uncalibrated")
+                Estimate(cost(probe.probe_length), cost(likely), cost(cfg.max_steps, 10), "uncalibrated")
             )
     return out
 
@@ -206,8 +265,9 @@ def print_estimate(jobs: list[Job], costs: list[Estimate], memory: list[float], 
         f"{len(jobs)} runs, estimated {likely:.1f} hours in total on this machine ({low:.1f} to {high:.1f})"
     )
     print(
-        "(each run one after another; --jobs N runs N at once. Basis: the episode length of finished runs "
-        "of the same kind, or uncalibrated: between the early episode length and max_steps)"
+        "(each run one after another; --jobs N runs N at once, each of them slower where they share cores: "
+        "docs/measurements.md. Basis: the episode length of finished runs "
+        "of the same kind, of the map, or uncalibrated: between the probe's episode length and max_steps)"
     )
     largest = max(2 * m + x for m, x in zip(memory, space, strict=True))
     print(
