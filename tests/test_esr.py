@@ -50,10 +50,8 @@ def test_schedule_first_evaluation_after_w_then_every_l_and_selection_every_u():
     assert out[1].selections["pseudo"].shape == (1, 2, run.hooks.budget)
     np.testing.assert_array_equal(np.asarray(final.hook_state.pseudo.sets), 3)
     np.testing.assert_array_equal(np.asarray(final.episodes), 1400)
-    # the cost estimate charges the stages this schedule runs
-    from experiments.sweep.budget import stage_counts
-
-    assert stage_counts(run.config) == (np.isfinite(psi[:, 0]).sum(), len(selected))
+    # the stage counts (what the cost estimate charges) are the stages this schedule runs
+    assert run.config.stage_counts() == (np.isfinite(psi[:, 0]).sum(), len(selected))
 
 
 def test_eidp_pseudo_start_share_follows_psi():

@@ -93,6 +93,17 @@ class RunConfig:
             discount=gamma,
         )
 
+    def stage_counts(self) -> tuple[int, int]:
+        """(L-stages, U-stages) one seed runs (``dsmc.esr.hooks.ESRHooks.on_boundary``'s
+        schedule): the L-stage at every e = W + bL <= episodes, the U-stage at every W + jU <
+        episodes; (0, 0) without stages."""
+        stage = self.stage
+        if not stage.staged or self.episodes < stage.W:
+            return 0, 0
+        n_l = (self.episodes - stage.W) // stage.block + 1
+        n_u = -(-(self.episodes - stage.W) // stage.U) if stage.restarts else 0
+        return n_l, n_u
+
     def original_cells(self, track) -> np.ndarray:
         """The cells of the original initial states I, at rest (int32[n, 2]): every free
         cell with ``random_start``, else the start line."""

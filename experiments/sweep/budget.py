@@ -71,18 +71,6 @@ class Probe:
     evaluation_s: float
 
 
-def stage_counts(cfg) -> tuple[int, int]:
-    """(L-stages, U-stages) of one seed of ``cfg`` (``dsmc.esr.hooks.ESRHooks.on_boundary``'s
-    schedule): the L-stage at every e = W + bL <= episodes, the U-stage at every W + jU <
-    episodes."""
-    stage = cfg.stage
-    if not stage.staged or cfg.episodes < stage.W:
-        return 0, 0
-    n_l = (cfg.episodes - stage.W) // stage.block + 1
-    n_u = -(-(cfg.episodes - stage.W) // stage.U) if stage.restarts else 0
-    return n_l, n_u
-
-
 def _stage_seconds(run: Run, state) -> tuple[float, float]:
     """Seconds of one seed's L-stage and U-stage on seed 0 of ``state`` (each jitted, the
     fastest of three compiled calls); 0 where the run has none."""
@@ -138,7 +126,7 @@ def _train_probe(config) -> tuple[float, float, float, float, float, Run, object
         started = time.perf_counter()
     l_stage_s, u_stage_s = _stage_seconds(run, state)
     x = np.asarray(steps[2:])
-    y = np.asarray(seconds[2:]) - (seeds * l_stage_s if run.staged else 0.0)
+    y = np.asarray(seconds[2:]) - seeds * l_stage_s  # 0 without stages
     kept = y / x <= 2 * np.median(y / x)
     x, y = x[kept], y[kept]
     step_s, block_s = np.polyfit(x, y, 1) if np.ptp(x) > 0.2 * x.mean() else (y.sum() / x.sum(), 0.0)
@@ -187,9 +175,9 @@ def final_cost(cfg, probe: Probe, engine: str, length: float, tied: int = 1) -> 
 
 def estimate(jobs: list[Job], folders: list[Path] = (), engine: str = "exact") -> list[Estimate]:
     """Seconds per job on this machine: episodes x (episode length x the probe's seconds per
-    step + its seconds per episode), plus each seed's L- and U-stages (``stage_counts``) at
-    the probe's cost of one, plus the final evaluation with ``engine`` (``final_cost``;
-    with smc one global evaluation is likely, 10 the most).
+    step + its seconds per episode), plus each seed's L- and U-stages
+    (``RunConfig.stage_counts``) at the probe's cost of one, plus the final evaluation with
+    ``engine`` (``final_cost``; with smc one global evaluation is likely, 10 the most).
     The episode length is the mean of finished runs of the same map, noise, learner and
     method in ``folders`` (and in the repository's results/reproduction), with a range of
     0.67-1.5 times it; with none of that kind, of any kind on the same map and noise; with
@@ -200,7 +188,7 @@ def estimate(jobs: list[Job], folders: list[Path] = (), engine: str = "exact") -
     for job in jobs:
         cfg = job.config
         probe = _probe(probe_config(cfg), engine)
-        n_l, n_u = stage_counts(cfg)
+        n_l, n_u = cfg.stage_counts()
         cost = lambda length, tied=1, cfg=cfg, probe=probe, n_l=n_l, n_u=n_u: (
             cfg.episodes * (length * probe.step_s + probe.episode_s)
             + cfg.seeds * (n_l * probe.l_stage_s + n_u * probe.u_stage_s)
