@@ -225,7 +225,9 @@ def test_ray_executor_on_a_local_cluster(tmp_path):
 
 
 def test_dry_run_prints_the_grid_and_a_measured_estimate(tmp_path):
-    result = _sweep("--preset", str(TINY), "--out", str(tmp_path / "o"), "--dry-run", timeout=300)
+    result = _sweep(
+        "--preset", str(TINY), "--out", str(tmp_path / "o"), "--dry-run", "--jobs", "1", timeout=300
+    )
     assert result.returncode == 0, result.stderr
     lines = result.stdout.splitlines()
     assert lines[0].split()[:2] == ["agent", "map"]
@@ -579,6 +581,30 @@ def test_the_estimate_takes_its_episode_length_from_finished_runs(tmp_path):
     # a statistical final evaluation: its rollouts measured, up to 10 tied global evaluations
     smc = estimate([job], [tmp_path], "smc")[0]
     assert 0 < smc.low < smc.likely < smc.high and smc.likely != longer.likely
+
+
+def test_the_wall_time_of_runs_at_once_follows_the_executors_order():
+    from experiments.sweep.budget import wall_seconds
+
+    assert wall_seconds([3.0, 1.0, 1.0, 1.0], 1) == 6.0
+    assert wall_seconds([3.0, 1.0, 1.0, 1.0], 2) == 3.0  # the three short ones beside the long one
+    assert wall_seconds([1.0, 1.0, 3.0], 2) == 4.0  # the long one starts when a worker frees
+    assert wall_seconds([2.0], 4) == 2.0
+
+
+def test_the_dry_run_prints_the_wall_time_of_runs_at_once(monkeypatch, capsys):
+    from experiments.sweep import budget
+
+    jobs = build_jobs(load_preset(str(TINY)))
+    costs = [budget.Estimate(1800.0, 3600.0, 7200.0, "uncalibrated")] * len(jobs)
+    monkeypatch.setattr(budget, "sharing_factor", lambda job, n: 1.5)
+    budget.print_estimate(jobs, costs, [0.0] * len(jobs), [0.0] * len(jobs), n_jobs=2)
+    out = capsys.readouterr().out
+    assert f"{len(jobs)} runs, estimated {len(jobs):.1f} hours in total" in out  # one after another
+    wall = budget.wall_seconds([1.5 * 3600.0] * len(jobs), 2) / 3600
+    assert f"with --jobs 2: {wall:.1f} hours of wall time" in out and "1.50 times as long" in out
+    budget.print_estimate(jobs, costs, [0.0] * len(jobs), [0.0] * len(jobs), n_jobs=1)
+    assert "with --jobs" not in capsys.readouterr().out
 
 
 def test_a_statistical_global_evaluation_reports_its_progress(monkeypatch):

@@ -3,9 +3,12 @@ and the measured time estimate of ``--dry-run``."""
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
+import multiprocessing
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -159,6 +162,34 @@ def _probe(config, engine: str) -> Probe:
     return Probe(step_s, episode_s, l_stage_s, u_stage_s, length, evaluation_s)
 
 
+def _shared_step_seconds(config) -> float:
+    """Seconds per step of ``config``'s training probe in a fresh process (a pool worker)."""
+    return _train_probe(config)[0]
+
+
+def sharing_factor(job: Job, n_jobs: int) -> float:
+    """How many times as long a run takes beside ``n_jobs - 1`` others as alone: the
+    training probe of ``job``'s kind, started in ``n_jobs`` processes at once (as the local
+    executor runs them), against its seconds per step alone. A run's XLA computations use
+    more than one core when they can, so runs at once slow each other even with one core
+    each (docs/measurements.md); at least 1, as a smaller ratio is timing noise."""
+    alone = _train_probe(probe_config(job.config))[0]
+    context = multiprocessing.get_context("spawn")  # JAX holds threads: no fork
+    with concurrent.futures.ProcessPoolExecutor(max_workers=n_jobs, mp_context=context) as pool:
+        shared = list(pool.map(_shared_step_seconds, [probe_config(job.config)] * n_jobs))
+    return max(1.0, float(np.mean(shared)) / alone)
+
+
+def wall_seconds(seconds: list[float], n_jobs: int) -> float:
+    """Wall seconds of runs taking ``seconds`` each when ``n_jobs`` run at once, each started
+    in grid order on the first worker free (the local executor's pool)."""
+    free_at = [0.0] * max(1, n_jobs)
+    for cost in seconds:
+        k = free_at.index(min(free_at))
+        free_at[k] += cost
+    return max(free_at)
+
+
 def final_cost(cfg, probe: Probe, engine: str, length: float, tied: int = 1) -> float:
     """Seconds of a run's final evaluation: every snapshot of every seed from the start
     states, then the global evaluation of the best, or with smc of each of ``tied`` tied
@@ -185,8 +216,9 @@ def estimate(jobs: list[Job], folders: list[Path] = (), engine: str = "exact") -
     (high)."""
     lengths = finished_lengths([*folders, CALIBRATION])
     out = []
-    for job in jobs:
+    for k, job in enumerate(jobs):
         cfg = job.config
+        print(f"probing {job.agent} @ {job.map} ({k + 1} of {len(jobs)})", file=sys.stderr, flush=True)
         probe = _probe(probe_config(cfg), engine)
         n_l, n_u = cfg.stage_counts()
         cost = lambda length, tied=1, cfg=cfg, probe=probe, n_l=n_l, n_u=n_u: (
@@ -239,7 +271,11 @@ def check_memory(jobs: list[Job], replay: list[float], space: list[float]) -> No
             )
 
 
-def print_estimate(jobs: list[Job], costs: list[Estimate], memory: list[float], space: list[float]) -> None:
+def print_estimate(
+    jobs: list[Job], costs: list[Estimate], memory: list[float], space: list[float], n_jobs: int = 1
+) -> None:
+    """The grid's table and totals: each run alone, and with ``n_jobs`` at once the grid's
+    wall time, each run slower by the measured ``sharing_factor``."""
     head = f"{'agent':<44} {'map':<16} {'seeds':>5} {'episodes':>9} {'replay GiB':>10} {'states GiB':>10}"
     print(f"{head} {'hours (likely, range)':>24}  basis")
     for job, cost, need, states in zip(jobs, costs, memory, space, strict=True):
@@ -250,12 +286,27 @@ def print_estimate(jobs: list[Job], costs: list[Estimate], memory: list[float], 
         )
     likely, low, high = (sum(getattr(c, f) for c in costs) / 3600 for f in ("likely", "low", "high"))
     print(
-        f"{len(jobs)} runs, estimated {likely:.1f} hours in total on this machine ({low:.1f} to {high:.1f})"
+        f"{len(jobs)} runs, estimated {likely:.1f} hours in total on this machine ({low:.1f} to {high:.1f}), "
+        "each run alone"
     )
+    n_jobs = min(n_jobs, len(jobs))
+    if n_jobs > 1:
+        costliest = max(range(len(jobs)), key=lambda k: costs[k].likely)
+        print(f"probing {n_jobs} runs at once ({jobs[costliest].agent})", file=sys.stderr, flush=True)
+        factor = sharing_factor(jobs[costliest], n_jobs)
+        wall = [
+            wall_seconds([factor * getattr(c, f) for c in costs], n_jobs) / 3600
+            for f in ("likely", "low", "high")
+        ]
+        print(
+            f"with --jobs {n_jobs}: {wall[0]:.1f} hours of wall time ({wall[1]:.1f} to {wall[2]:.1f}); each run "
+            f"takes {factor:.2f} times as long beside {n_jobs - 1} other{'s' if n_jobs > 2 else ''} (measured: "
+            f"{n_jobs} probes at once)"
+        )
     print(
-        "(each run one after another; --jobs N runs N at once, each of them slower where they share cores: "
-        "docs/measurements.md. Basis: the episode length of finished runs "
-        "of the same kind, of the map, or uncalibrated: between the probe's episode length and max_steps)"
+        "(anything else the machine runs meanwhile slows the runs further. Basis: the episode length "
+        "of finished runs of the same kind, of the map, or uncalibrated: between the probe's episode "
+        "length and max_steps)"
     )
     largest = max(2 * m + x for m, x in zip(memory, space, strict=True))
     print(

@@ -116,7 +116,8 @@ def main(argv=None) -> int:
         space = [space_memory(j, args.final_eval) for j in jobs]
         check_memory(jobs, memory, space)
         if args.dry_run:
-            print_estimate(jobs, estimate(jobs, [args.out], args.final_eval), memory, space)
+            at_once = 1 if args.executor == "ray" else args.jobs or default_jobs(len(jobs))
+            print_estimate(jobs, estimate(jobs, [args.out], args.final_eval), memory, space, at_once)
             return 0
         check_out(args.out)
         with FolderLock(args.out):
