@@ -592,13 +592,12 @@ def test_the_wall_time_of_runs_at_once_follows_the_executors_order():
     assert wall_seconds([2.0], 4) == 2.0
 
 
-def test_the_dry_run_prints_the_wall_time_of_runs_at_once(monkeypatch, capsys):
+def test_the_dry_run_prints_the_wall_time_of_runs_at_once(capsys):
     from experiments.sweep import budget
 
     jobs = build_jobs(load_preset(str(TINY)))
     costs = [budget.Estimate(1800.0, 3600.0, 7200.0, "uncalibrated")] * len(jobs)
-    monkeypatch.setattr(budget, "sharing_factor", lambda job, n: 1.5)
-    budget.print_estimate(jobs, costs, [0.0] * len(jobs), [0.0] * len(jobs), n_jobs=2)
+    budget.print_estimate(jobs, costs, [0.0] * len(jobs), [0.0] * len(jobs), n_jobs=2, factor=1.5)
     out = capsys.readouterr().out
     assert f"{len(jobs)} runs, estimated {len(jobs):.1f} hours in total" in out  # one after another
     wall = budget.wall_seconds([1.5 * 3600.0] * len(jobs), 2) / 3600

@@ -173,6 +173,7 @@ def sharing_factor(job: Job, n_jobs: int) -> float:
     executor runs them), against its seconds per step alone. A run's XLA computations use
     more than one core when they can, so runs at once slow each other even with one core
     each (docs/measurements.md); at least 1, as a smaller ratio is timing noise."""
+    print(f"probing {n_jobs} runs at once ({job.agent} @ {job.map})", file=sys.stderr, flush=True)
     alone = _train_probe(probe_config(job.config))[0]
     context = multiprocessing.get_context("spawn")  # JAX holds threads: no fork
     with concurrent.futures.ProcessPoolExecutor(max_workers=n_jobs, mp_context=context) as pool:
@@ -272,10 +273,15 @@ def check_memory(jobs: list[Job], replay: list[float], space: list[float]) -> No
 
 
 def print_estimate(
-    jobs: list[Job], costs: list[Estimate], memory: list[float], space: list[float], n_jobs: int = 1
+    jobs: list[Job],
+    costs: list[Estimate],
+    memory: list[float],
+    space: list[float],
+    n_jobs: int = 1,
+    factor: float = 1.0,
 ) -> None:
     """The grid's table and totals: each run alone, and with ``n_jobs`` at once the grid's
-    wall time, each run slower by the measured ``sharing_factor``."""
+    wall time, each run ``factor`` (``sharing_factor``) times as long as alone."""
     head = f"{'agent':<44} {'map':<16} {'seeds':>5} {'episodes':>9} {'replay GiB':>10} {'states GiB':>10}"
     print(f"{head} {'hours (likely, range)':>24}  basis")
     for job, cost, need, states in zip(jobs, costs, memory, space, strict=True):
@@ -289,11 +295,7 @@ def print_estimate(
         f"{len(jobs)} runs, estimated {likely:.1f} hours in total on this machine ({low:.1f} to {high:.1f}), "
         "each run alone"
     )
-    n_jobs = min(n_jobs, len(jobs))
     if n_jobs > 1:
-        costliest = max(range(len(jobs)), key=lambda k: costs[k].likely)
-        print(f"probing {n_jobs} runs at once ({jobs[costliest].agent})", file=sys.stderr, flush=True)
-        factor = sharing_factor(jobs[costliest], n_jobs)
         wall = [
             wall_seconds([factor * getattr(c, f) for c in costs], n_jobs) / 3600
             for f in ("likely", "low", "high")
