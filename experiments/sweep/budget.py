@@ -20,6 +20,7 @@ from agents.dqn import replay_capacity
 from dsmc.esr import Run, seed_policy
 from dsmc.smc import DEFAULT_CHUNK
 from experiments.sweep.errors import SweepError
+from experiments.sweep.executors import _die_with_parent
 from experiments.sweep.folder import SweepFolder
 from experiments.sweep.presets import Job
 from racetrack_jax import Racetrack, load_track
@@ -174,10 +175,13 @@ def sharing_factor(job: Job, n_jobs: int) -> float:
     more than one core when they can, so runs at once slow each other even with one core
     each (docs/measurements.md); at least 1, as a smaller ratio is timing noise."""
     print(f"probing {n_jobs} runs at once ({job.agent} @ {job.map})", file=sys.stderr, flush=True)
-    alone = _train_probe(probe_config(job.config))[0]
+    config = probe_config(job.config)
+    alone = _train_probe(config)[0]
     context = multiprocessing.get_context("spawn")  # JAX holds threads: no fork
-    with concurrent.futures.ProcessPoolExecutor(max_workers=n_jobs, mp_context=context) as pool:
-        shared = list(pool.map(_shared_step_seconds, [probe_config(job.config)] * n_jobs))
+    with concurrent.futures.ProcessPoolExecutor(
+        max_workers=n_jobs, mp_context=context, initializer=_die_with_parent, initargs=(os.getpid(),)
+    ) as pool:  # like the executor's pool: its workers end with a killed dry run
+        shared = list(pool.map(_shared_step_seconds, [config] * n_jobs))
     return max(1.0, float(np.mean(shared)) / alone)
 
 
