@@ -1,6 +1,7 @@
 import os
 import shutil
 import tempfile
+import types
 from pathlib import Path
 
 import pytest
@@ -30,3 +31,16 @@ def shared_dir() -> Path:
     if not SHARED.is_dir():
         pytest.skip("../shared is absent")
     return SHARED
+
+
+@pytest.fixture(scope="session")
+def finished_tiny_run(tmp_path_factory):
+    """A finished tiny DQN run (tests/data/tiny.toml at 200 episodes: 2 seeds, 2 snapshots),
+    shared by the tests that read one: its job, folder and summary. Copy it to change it."""
+    from experiments.sweep.presets import build_jobs, load_preset
+    from experiments.sweep.runner import run_job
+
+    out = tmp_path_factory.mktemp("finished")
+    job = build_jobs(load_preset(str(Path(__file__).parent / "data" / "tiny.toml")), episodes=200)[0]
+    summary = run_job(job, out)
+    return types.SimpleNamespace(job=job, folder=out / job.slug, summary=summary)

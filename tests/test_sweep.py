@@ -5,6 +5,7 @@ import io
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -472,11 +473,10 @@ def test_one_table_per_folder_a_lock_and_corrupt_files(tmp_path):
     assert report.returncode == 2 and "holds no runs" in report.stderr
 
 
-def test_missing_call_files_are_found_at_resume(tmp_path):
-    out = tmp_path / "out"
-    job = build_jobs(load_preset(str(TINY)), episodes=200)[0]
-    run_job(job, out)
+def test_missing_call_files_are_found_at_resume(tmp_path, finished_tiny_run):
+    out, job = tmp_path / "out", finished_tiny_run.job
     run = out / job.slug
+    shutil.copytree(finished_tiny_run.folder, run)
     (run / "summary.json").unlink()
     assert not (run / "checkpoint.pkl").exists()  # a finished run left none; make an unfinished one
     plan_run = Run(job.config)

@@ -266,3 +266,21 @@ def config_dict(config: RunConfig) -> dict:
 def job_record(job: Job) -> dict:
     """What identifies a run: its agent, configuration and the content of its track."""
     return {"agent": job.agent, **config_dict(job.config), "track_sha1": load_track(job.config.map).digest}
+
+
+def job_from_record(record: dict) -> Job:
+    """The job a run folder's ``config.json`` (``job_record``) describes, so that a tool can
+    read a kept run without its preset."""
+
+    def tupled(section: dict) -> dict:  # JSON lists back to the layer-size tuples
+        return {k: tuple(v) if isinstance(v, list) else v for k, v in section.items()}
+
+    run = {k: v for k, v in record.items() if k not in ("agent", "track_sha1", "stage", "dqn", "ppo")}
+    try:
+        config = RunConfig(
+            **run, stage=StageConfig(**tupled(record["stage"])), dqn=DQNConfig(**tupled(record["dqn"])),
+            ppo=PPOConfig(**tupled(record["ppo"])),
+        )  # fmt: skip
+        return Job(agent=record["agent"], map=config.map, config=config)
+    except (KeyError, TypeError, ValueError) as err:
+        raise SweepError(f"the run's config.json is no configuration this version reads: {err}") from err

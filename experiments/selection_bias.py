@@ -1,0 +1,148 @@
+"""The thesis's protocol against exact values: how much picking the best of many DSMC
+estimates overstates a run's initial GRP.
+
+    python -m experiments.selection_bias RUN_FOLDER [--json OUT]
+
+Chapter 6 reports the best-performing snapshot's initial GRP, each snapshot's a DSMC
+estimate (section 4.2: eps = kappa = 0.05, 738 runs per start state). The maximum of many
+noisy estimates lies above the truth. For every snapshot of every seed of a finished run
+(its call files) this measures, from the start line:
+
+- ``exact``: each snapshot's exact initial GRP per start cell (``dsmc.exact``), and the best;
+- ``drawn``: the protocol run once, each snapshot's DSMC estimate (``dsmc.evaluate``), the best
+  estimate and the exact value of the snapshot it picks;
+- ``resampled``: the protocol's distribution, the estimates drawn ``--resamples`` times from
+  the exact values (a DSMC GRP estimate from one start cell is Binomial(runs, p) / runs, runs
+  being independent episodes), as the mean and the 5th / 95th percentiles.
+
+A folder of kept results (no call files) holds only each snapshot's mean over the start
+cells; from it ``resampled`` is an upper bound on the spread (one binomial of runs x cells
+draws at the mean has at least the variance of the cells' sum), marked ``bound``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import dsmc
+from dsmc.esr import Run, seed_policy
+from experiments.sweep.errors import SweepError
+from experiments.sweep.folder import RunFolder, atomic_write_json
+from experiments.sweep.presets import job_from_record
+
+
+def snapshot_values(run: Run, folder: RunFolder, runs: int, key) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Episodes [K], exact GRP [K, S, cells] and one DSMC draw [K, S, cells] of every snapshot
+    of every seed from the original start cells."""
+    plan = run.plan()
+    snapshots = [i for i, call in enumerate(plan) if call.snapshot]
+    template = seed_policy(run.learner, run.all_seeds(run.init(jax.random.key(0))).learner, 0)
+    treedef = jax.tree.structure(template.params)
+    orig = jnp.asarray(run.original_pos)
+    exact, drawn = [], []
+    for i in snapshots:
+        leaves = folder.read_call(i).params
+        per_seed = [[], []]
+        for s in range(run.config.seeds):
+            policy = template.replace(params=jax.tree.unflatten(treedef, [x[s] for x in leaves]))
+            table = dsmc.exact(run.env, run.env_params, policy)
+            per_seed[0].append(np.asarray(table.grp_at(orig, jnp.zeros_like(orig))))
+            key, sub = jax.random.split(key)
+            estimate = dsmc.evaluate(
+                run.env, run.env_params, policy, orig, jnp.zeros_like(orig), sub, runs=runs
+            )
+            per_seed[1].append(np.asarray(estimate.grp))
+        exact.append(per_seed[0])
+        drawn.append(per_seed[1])
+    return np.asarray([plan[i].end for i in snapshots]), np.asarray(exact), np.asarray(drawn)
+
+
+def protocol(estimates: np.ndarray, exact: np.ndarray) -> tuple[float, float]:
+    """The best mean estimate over snapshots and seeds (first of ties), and the exact
+    initial GRP of the snapshot it picks. estimates, exact: [K, S, cells]."""
+    mean = estimates.mean(-1).ravel()
+    pick = int(np.argmax(mean))
+    return float(mean[pick]), float(exact.mean(-1).ravel()[pick])
+
+
+def resample(exact: np.ndarray, runs: int, n: int, rng) -> dict:
+    """The protocol's figure over ``n`` draws of Binomial(runs, p) / runs per cell."""
+    best, picked = np.empty(n), np.empty(n)
+    for r in range(n):
+        best[r], picked[r] = protocol(rng.binomial(runs, np.clip(exact, 0, 1)) / runs, exact)
+    return {
+        "protocol_mean": float(best.mean()),
+        "protocol_p5": float(np.percentile(best, 5)),
+        "protocol_p95": float(np.percentile(best, 95)),
+        "picked_exact_mean": float(picked.mean()),
+        "bias_mean": float(best.mean()) - float(exact.mean(-1).max()),
+    }
+
+
+def from_curves(folder: RunFolder) -> np.ndarray:
+    """[K, S, 1] exact initial GRPs of a kept results folder (the mean over its start cells)."""
+    curves = folder.read_curves()
+    if curves is None or "snapshot_initial_grp" not in curves:
+        raise SweepError(f"{folder.path} holds neither call files nor curves.npz: is it a finished run?")
+    return curves["snapshot_initial_grp"][..., None]
+
+
+def measure(run: Run, folder: RunFolder, runs: int, resamples: int, seed: int) -> dict:
+    """The measurement's record (the module's docstring)."""
+    rng, n_cells = np.random.default_rng(seed), run.n_orig
+    if folder.n_calls == len(run.plan()):
+        episodes, exact, drawn = snapshot_values(run, folder, runs, jax.random.key(seed))
+        best, picked = protocol(drawn, exact)
+        bias = best - float(exact.mean(-1).max())
+        record = {"source": "call files", "drawn": {"protocol": best, "picked_exact": picked, "bias": bias}}
+        cells_runs = runs
+    else:
+        exact, record = from_curves(folder), {"source": "curves (bound)"}
+        cells_runs = runs * n_cells  # one binomial for the mean over the cells: the spread's bound
+    by_seed = exact.mean(-1).max(0)
+    record.update(
+        runs=runs, start_cells=n_cells, snapshots=exact.shape[0], seeds=exact.shape[1],
+        exact_best=float(by_seed.max()), exact_best_by_seed=[float(x) for x in by_seed],
+        resampled={"draws": resamples, **resample(exact, cells_runs, resamples, rng)},
+    )  # fmt: skip
+    return record
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m experiments.selection_bias", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    parser.add_argument("folder", type=Path, help="a run's folder: its call files, or its kept results")
+    parser.add_argument("--eps", type=float, default=0.05, help="DSMC's eps (default 0.05, section 4.2's)")
+    parser.add_argument("--kappa", type=float, default=0.05, help="DSMC's kappa (default 0.05)")
+    parser.add_argument("--resamples", type=int, default=2000)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", type=Path, help="write the record here too")
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        if args.resamples < 1:
+            raise SweepError(f"--resamples must be at least 1, got {args.resamples}")
+        runs = dsmc.sample_size(args.eps, args.kappa)
+        folder = RunFolder(args.folder.parent, args.folder.name)
+        stored = folder.stored_config()
+        if stored is None:
+            raise SweepError(f"{args.folder} holds no config.json: point it at a run's folder")
+        record = measure(Run(job_from_record(stored).config), folder, runs, args.resamples, args.seed)
+    except (SweepError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    record = {"run": args.folder.name, "eps": args.eps, "kappa": args.kappa, **record}
+    print(json.dumps(record, indent=1))
+    if args.json is not None:
+        atomic_write_json(args.json, record)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
