@@ -38,30 +38,31 @@ from experiments.sweep.folder import RunFolder, atomic_write_json
 from experiments.sweep.presets import job_from_record
 
 
-def snapshot_values(run: Run, folder: RunFolder, runs: int, key) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Episodes [K], exact GRP [K, S, cells] and one DSMC draw [K, S, cells] of every snapshot
-    of every seed from the original start cells."""
+def snapshot_values(
+    run: Run, folder: RunFolder, seeds: list[int], runs: int, key
+) -> tuple[np.ndarray, np.ndarray]:
+    """Exact GRP [K, S, cells] and one DSMC draw [K, S, cells] of every snapshot of each of
+    ``seeds`` from the original start cells."""
     plan = run.plan()
-    snapshots = [i for i, call in enumerate(plan) if call.snapshot]
     template = seed_policy(run.learner, run.all_seeds(run.init(jax.random.key(0))).learner, 0)
     treedef = jax.tree.structure(template.params)
     orig = jnp.asarray(run.original_pos)
     exact, drawn = [], []
-    for i in snapshots:
+    for i in [i for i, call in enumerate(plan) if call.snapshot]:
         leaves = folder.read_call(i).params
-        per_seed = [[], []]
-        for s in range(run.config.seeds):
+        exact_row, drawn_row = [], []
+        for s in seeds:
             policy = template.replace(params=jax.tree.unflatten(treedef, [x[s] for x in leaves]))
             table = dsmc.exact(run.env, run.env_params, policy)
-            per_seed[0].append(np.asarray(table.grp_at(orig, jnp.zeros_like(orig))))
+            exact_row.append(np.asarray(table.grp_at(orig, jnp.zeros_like(orig))))
             key, sub = jax.random.split(key)
             estimate = dsmc.evaluate(
                 run.env, run.env_params, policy, orig, jnp.zeros_like(orig), sub, runs=runs
             )
-            per_seed[1].append(np.asarray(estimate.grp))
-        exact.append(per_seed[0])
-        drawn.append(per_seed[1])
-    return np.asarray([plan[i].end for i in snapshots]), np.asarray(exact), np.asarray(drawn)
+            drawn_row.append(np.asarray(estimate.grp))
+        exact.append(exact_row)
+        drawn.append(drawn_row)
+    return np.asarray(exact), np.asarray(drawn)
 
 
 def protocol(estimates: np.ndarray, exact: np.ndarray) -> tuple[float, float]:
@@ -95,20 +96,22 @@ def from_curves(folder: RunFolder) -> np.ndarray:
 
 
 def measure(run: Run, folder: RunFolder, runs: int, resamples: int, seed: int) -> dict:
-    """The measurement's record (the module's docstring)."""
+    """The measurement's record (the module's docstring), over the seeds that did not diverge."""
     rng, n_cells = np.random.default_rng(seed), run.n_orig
+    diverged = set((folder.summary() or {}).get("diverged_seeds", ()))
+    seeds = [s for s in range(run.config.seeds) if s not in diverged]
     if folder.n_calls == len(run.plan()):
-        episodes, exact, drawn = snapshot_values(run, folder, runs, jax.random.key(seed))
+        exact, drawn = snapshot_values(run, folder, seeds, runs, jax.random.key(seed))
         best, picked = protocol(drawn, exact)
         bias = best - float(exact.mean(-1).max())
         record = {"source": "call files", "drawn": {"protocol": best, "picked_exact": picked, "bias": bias}}
         cells_runs = runs
     else:
-        exact, record = from_curves(folder), {"source": "curves (bound)"}
+        exact, record = from_curves(folder)[:, seeds], {"source": "curves (bound)"}
         cells_runs = runs * n_cells  # one binomial for the mean over the cells: the spread's bound
     by_seed = exact.mean(-1).max(0)
     record.update(
-        runs=runs, start_cells=n_cells, snapshots=exact.shape[0], seeds=exact.shape[1],
+        runs=runs, start_cells=n_cells, snapshots=exact.shape[0], seeds=seeds,
         exact_best=float(by_seed.max()), exact_best_by_seed=[float(x) for x in by_seed],
         resampled={"draws": resamples, **resample(exact, cells_runs, resamples, rng)},
     )  # fmt: skip
@@ -133,7 +136,12 @@ def main(argv=None) -> int:
         stored = folder.stored_config()
         if stored is None:
             raise SweepError(f"{args.folder} holds no config.json: point it at a run's folder")
-        record = measure(Run(job_from_record(stored).config), folder, runs, args.resamples, args.seed)
+        config = job_from_record(stored).config
+        if config.stage.prop != "grp":
+            raise SweepError(
+                f"{args.folder.name} picks its best snapshot by initial return: this measures GRP runs"
+            )
+        record = measure(Run(config), folder, runs, args.resamples, args.seed)
     except (SweepError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

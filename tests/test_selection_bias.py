@@ -49,7 +49,7 @@ def test_a_finished_run_is_measured_from_its_calls_and_from_its_kept_results(
     assert selection_bias.main([str(folder), "--resamples", "50", "--json", str(tmp_path / "b.json")]) == 0
     record = json.loads((tmp_path / "b.json").read_text())
     assert json.loads(capsys.readouterr().out) == record
-    assert record["source"] == "call files" and (record["snapshots"], record["seeds"]) == (2, 2)
+    assert record["source"] == "call files" and (record["snapshots"], record["seeds"]) == (2, [0, 1])
     assert record["runs"] == 738 and record["drawn"]["picked_exact"] <= record["exact_best"] + 1e-9
     # the same exact values as the final evaluation, and each seed's best as its summary lists it
     assert record["exact_best"] == pytest.approx(summary["row"]["initial_grp"], abs=1e-6)
@@ -75,3 +75,12 @@ def test_bad_input_is_one_error_line(tmp_path, capsys, args, message):
     assert selection_bias.main([a.format(tmp=tmp_path) for a in args]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and message in err and err.count("\n") == 1
+
+
+def test_a_run_judged_by_its_return_is_refused(tmp_path, capsys):
+    job = next(j for j in build_jobs(load_preset("thesis-r-best")) if j.config.stage.prop == "return")
+    folder = RunFolder(tmp_path, job.slug)
+    folder.path.mkdir()
+    folder.write_config({"agent": job.agent, **config_dict(job.config), "track_sha1": "-"})
+    assert selection_bias.main([str(folder.path)]) == 2
+    assert "picks its best snapshot by initial return" in capsys.readouterr().err
