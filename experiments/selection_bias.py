@@ -4,8 +4,8 @@ estimates overstates a run's initial GRP.
     python -m experiments.selection_bias RUN_FOLDER [--json OUT]
 
 Chapter 6 reports the best-performing snapshot's initial GRP, each snapshot's a DSMC
-estimate (section 4.2: eps = kappa = 0.05, 738 runs per start state). The maximum of many
-noisy estimates lies above the truth. For every snapshot of every seed of a finished run
+estimate (Appendix A.1: eps_err = kappa = 0.05; section 4.2's bound: 738 runs per start
+state). The maximum of many noisy estimates lies above the truth. For every snapshot of every seed of a finished run
 (its call files) this measures, from the start line:
 
 - ``exact``: each snapshot's exact initial GRP per start cell (``dsmc.exact``), and the best;
@@ -91,7 +91,9 @@ def from_curves(folder: RunFolder) -> np.ndarray:
     """[K, S, 1] exact initial GRPs of a kept results folder (the mean over its start cells)."""
     curves = folder.read_curves()
     if curves is None or "snapshot_initial_grp" not in curves:
-        raise SweepError(f"{folder.path} holds neither call files nor curves.npz: is it a finished run?")
+        raise SweepError(
+            f"{folder.path} holds neither all the run's call files nor curves.npz: is it a finished run?"
+        )
     return curves["snapshot_initial_grp"][..., None]
 
 
