@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dsmc.esr import Run, seed_policy
+from dsmc.esr import Run, seed_policy, stored_policy
 from experiments.sweep.errors import SweepError
 from experiments.sweep.folder import RunFolder
 from experiments.sweep.presets import build_jobs, load_preset
@@ -46,8 +46,7 @@ def snapshot(run: Run, folder: RunFolder, episode: int, seed: int):
     if episode not in stages:
         raise SweepError(f"no U-stage at episode {episode} in {folder.path}: choose one of W + jU")
     template = seed_policy(run.learner, run.all_seeds(run.init(jax.random.key(0))).learner, 0)
-    treedef = jax.tree.structure(template.params)
-    policy = template.replace(params=jax.tree.unflatten(treedef, [x[seed] for x in result.params]))
+    policy = stored_policy(template, result.params, seed)
     pseudo = result.selections["pseudo"][stages.index(episode)][seed]
     return policy, pseudo[pseudo >= 0], len(pseudo)
 

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import dsmc
-from dsmc.esr import seed_policy
+from dsmc.esr import seed_policy, stored_policy
 
 CURVE_NAMES = (
     "episode", "mean_return", "e_orig", "psi", "pseudo_share", "frontier_episode", "frontier_pseudo",
@@ -93,7 +93,6 @@ def score_snapshots(
     """Every snapshot of every healthy seed, evaluated from the original start states;
     and the key after the statistical evaluations' draws."""
     env, params = run.env, run.env_params
-    treedef = jax.tree.structure(template.params)
     orig = jnp.asarray(run.original_pos)
     plan = run.plan()
     snapshots = [i for i, call in enumerate(plan) if call.snapshot]
@@ -103,7 +102,7 @@ def score_snapshots(
             progress(f"final evaluation: snapshot {n + 1} of {len(snapshots)}")
         leaves = folder.read_call(i).params
         for s in healthy:
-            policy = template.replace(params=jax.tree.unflatten(treedef, [x[s] for x in leaves]))
+            policy = stored_policy(template, leaves, s)
             key, sub = jax.random.split(key)
             grp, ret, var = _values(env, params, policy, orig, jnp.zeros_like(orig), engine, sub)
             scores.append(Score(i, s, plan[i].end, grp.mean(), ret.mean(), var.mean(), policy))

@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import dsmc
-from dsmc.esr import Run, seed_policy
+from dsmc.esr import Run, seed_policy, stored_policy
 from experiments.sweep.errors import SweepError
 from experiments.sweep.folder import RunFolder, atomic_write_json
 from experiments.sweep.presets import job_from_record
@@ -45,14 +45,13 @@ def snapshot_values(
     ``seeds`` from the original start cells."""
     plan = run.plan()
     template = seed_policy(run.learner, run.all_seeds(run.init(jax.random.key(0))).learner, 0)
-    treedef = jax.tree.structure(template.params)
     orig = jnp.asarray(run.original_pos)
     exact, drawn = [], []
     for i in [i for i, call in enumerate(plan) if call.snapshot]:
         leaves = folder.read_call(i).params
         exact_row, drawn_row = [], []
         for s in seeds:
-            policy = template.replace(params=jax.tree.unflatten(treedef, [x[s] for x in leaves]))
+            policy = stored_policy(template, leaves, s)
             table = dsmc.exact(run.env, run.env_params, policy)
             exact_row.append(np.asarray(table.grp_at(orig, jnp.zeros_like(orig))))
             key, sub = jax.random.split(key)
@@ -65,25 +64,26 @@ def snapshot_values(
     return np.asarray(exact), np.asarray(drawn)
 
 
-def protocol(estimates: np.ndarray, exact: np.ndarray) -> tuple[float, float]:
+def protocol(estimates: np.ndarray, initial: np.ndarray) -> tuple[float, float]:
     """The best mean estimate over snapshots and seeds (first of ties), and the exact
-    initial GRP of the snapshot it picks. estimates, exact: [K, S, cells]."""
+    initial GRP of the snapshot it picks. estimates: [K, S, cells]; initial (the exact
+    initial GRPs, the mean over the cells): [K, S]."""
     mean = estimates.mean(-1).ravel()
     pick = int(np.argmax(mean))
-    return float(mean[pick]), float(exact.mean(-1).ravel()[pick])
+    return float(mean[pick]), float(initial.ravel()[pick])
 
 
 def resample(exact: np.ndarray, runs: int, n: int, rng) -> dict:
     """The protocol's figure over ``n`` draws of Binomial(runs, p) / runs per cell."""
-    best, picked = np.empty(n), np.empty(n)
+    best, picked, initial, p = np.empty(n), np.empty(n), exact.mean(-1), np.clip(exact, 0, 1)
     for r in range(n):
-        best[r], picked[r] = protocol(rng.binomial(runs, np.clip(exact, 0, 1)) / runs, exact)
+        best[r], picked[r] = protocol(rng.binomial(runs, p) / runs, initial)
     return {
         "protocol_mean": float(best.mean()),
         "protocol_p5": float(np.percentile(best, 5)),
         "protocol_p95": float(np.percentile(best, 95)),
         "picked_exact_mean": float(picked.mean()),
-        "bias_mean": float(best.mean()) - float(exact.mean(-1).max()),
+        "bias_mean": float(best.mean()) - float(initial.max()),
     }
 
 
@@ -104,7 +104,7 @@ def measure(run: Run, folder: RunFolder, runs: int, resamples: int, seed: int) -
     seeds = [s for s in range(run.config.seeds) if s not in diverged]
     if folder.n_calls == len(run.plan()):
         exact, drawn = snapshot_values(run, folder, seeds, runs, jax.random.key(seed))
-        best, picked = protocol(drawn, exact)
+        best, picked = protocol(drawn, exact.mean(-1))
         bias = best - float(exact.mean(-1).max())
         record = {"source": "call files", "drawn": {"protocol": best, "picked_exact": picked, "bias": bias}}
         cells_runs = runs

@@ -25,7 +25,7 @@ def test_the_best_of_many_estimates_reads_high_and_picks_no_better():
     one[17, 1] = 0.8  # one clear best: next to none
     spread = {}
     for name, exact in (("tied", tied), ("one", one)):
-        best, picked_exact = selection_bias.protocol(rng.binomial(738, exact) / 738, exact)
+        best, picked_exact = selection_bias.protocol(rng.binomial(738, exact) / 738, exact.mean(-1))
         assert picked_exact <= exact.mean(-1).max() + 1e-12 and 0 <= best <= 1
         spread[name] = selection_bias.resample(exact, 738, 500, rng)
         assert spread[name]["picked_exact_mean"] <= exact.mean(-1).max() + 1e-12

@@ -14,6 +14,7 @@ from dsmc.esr.driver import (
     diverged,
     seed_policy,
     start_grp_curves,
+    stored_policy,
     train,
     watch_divergence,
 )
@@ -33,6 +34,7 @@ __all__ = [
     "replay_memory",
     "seed_policy",
     "start_grp_curves",
+    "stored_policy",
     "train",
     "watch_divergence",
 ]

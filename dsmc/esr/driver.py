@@ -404,6 +404,13 @@ def seed_policy(learner, learner_states, seed: int):
     return learner.policy(jax.tree.map(lambda x: x[seed], learner_states))
 
 
+def stored_policy(template, params, seed: int):
+    """One seed's greedy policy from a call's stored parameters (``CallResult.params``, the
+    leaves of the seed-vmapped network parameters), in ``template``'s structure."""
+    leaves = [x[seed] for x in params]
+    return template.replace(params=jax.tree.unflatten(jax.tree.structure(template.params), leaves))
+
+
 def start_grp_curves(config: RunConfig, key: jax.Array):
     """Train ``config`` and evaluate each seed's greedy policy exactly from the start cells
     (same noise and step cap) at every snapshot. Returns curves float[S, snapshots] (NaN
@@ -415,7 +422,6 @@ def start_grp_curves(config: RunConfig, key: jax.Array):
     eval_params = run.env_params.replace(random_start=False)
     pos, vel = dsmc.start_states(run.env)
     template = seed_policy(run.learner, state.loop.learner, 0)
-    treedef = jax.tree.structure(template.params)
     curves, records, marked = [], [], {}
     plan = run.plan()
 
@@ -429,7 +435,7 @@ def start_grp_curves(config: RunConfig, key: jax.Array):
             if s in marked:
                 grp.append(float("nan"))
                 continue
-            policy = template.replace(params=jax.tree.unflatten(treedef, [p[s] for p in result.params]))
+            policy = stored_policy(template, result.params, s)
             grp.append(float(dsmc.exact(run.env, eval_params, policy).grp_at(pos, vel).mean()))
         curves.append(grp)
 

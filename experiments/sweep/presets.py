@@ -232,7 +232,7 @@ def build_jobs(
 
             def pick(keys, section, agent=agent):
                 chosen = {**preset.get(section, {}), **{k: v for k, v in agent.items() if k in keys}}
-                return {k: tuple(v) if isinstance(v, list) else v for k, v in chosen.items()}  # layer sizes
+                return _tupled(chosen)
 
             try:
                 stage = StageConfig(**pick(STAGE_KEYS, "stage"))
@@ -268,18 +268,19 @@ def job_record(job: Job) -> dict:
     return {"agent": job.agent, **config_dict(job.config), "track_sha1": load_track(job.config.map).digest}
 
 
+def _tupled(section: dict) -> dict:
+    """A section's lists (TOML's and JSON's) as the tuples the configs hold (layer sizes)."""
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in section.items()}
+
+
 def job_from_record(record: dict) -> Job:
     """The job a run folder's ``config.json`` (``job_record``) describes, so that a tool can
     read a kept run without its preset."""
-
-    def tupled(section: dict) -> dict:  # JSON lists back to the layer-size tuples
-        return {k: tuple(v) if isinstance(v, list) else v for k, v in section.items()}
-
     run = {k: v for k, v in record.items() if k not in ("agent", "track_sha1", "stage", "dqn", "ppo")}
     try:
         config = RunConfig(
-            **run, stage=StageConfig(**tupled(record["stage"])), dqn=DQNConfig(**tupled(record["dqn"])),
-            ppo=PPOConfig(**tupled(record["ppo"])),
+            **run, stage=StageConfig(**_tupled(record["stage"])), dqn=DQNConfig(**_tupled(record["dqn"])),
+            ppo=PPOConfig(**_tupled(record["ppo"])),
         )  # fmt: skip
         return Job(agent=record["agent"], map=config.map, config=config)
     except (KeyError, TypeError, ValueError) as err:
