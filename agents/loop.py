@@ -372,9 +372,11 @@ def restart_waiting(spec: Spec, s: LoopState, target: jax.Array) -> LoopState:
 
 
 def advance(spec: Spec, on_boundary: Callable | None, s: LoopState, target: jax.Array):
-    """Step every seed until one reaches ``target`` (int32[S] episodes), handling the
-    boundaries on the way. Returns the state and the number of chunks computed (the
-    computed seed-steps are chunks x K x S; ``steps`` counts the useful ones)."""
+    """Step every seed below its ``target`` (int32[S] episodes) until one of them reaches
+    it, handling the boundaries on the way; a seed already at its target (one done with
+    its run, kept so that S and the compiled program stay the same) does not move. Returns
+    the state and the number of chunks computed (the computed seed-steps are chunks x K x
+    S; ``steps`` counts the useful ones)."""
     learner = spec.learner
     K, n_u = learner.update_every, StepDraws.size(learner, spec.observer)
 
@@ -384,6 +386,7 @@ def advance(spec: Spec, on_boundary: Callable | None, s: LoopState, target: jax.
         return key, sampling.to_uniform(words[: K * n_u]).reshape(K, n_u), words[K * n_u :]
 
     s = jax.vmap(functools.partial(restart_waiting, spec))(s, target)
+    active = s.episodes < target
 
     def body(carry):
         s, chunks = carry
@@ -403,7 +406,7 @@ def advance(spec: Spec, on_boundary: Callable | None, s: LoopState, target: jax.
 
     def cond(carry):
         s, _ = carry
-        return jnp.all(s.episodes < target)
+        return jnp.any(active) & jnp.all((s.episodes < target) | ~active)
 
     return jax.lax.while_loop(cond, body, (s, jnp.int32(0)))
 

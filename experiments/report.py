@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import sys
 from pathlib import Path
 
@@ -231,6 +232,49 @@ def read_rows(table: Path) -> list[dict]:
     return rows
 
 
+def _f(x: float) -> str:
+    return f"{x:+.3f}" if round(x, 3) else "0.000"
+
+
+def selection_bias_lines(out: Path, rows: list[dict]) -> list[str]:
+    """A table of the records that ``python -m experiments.selection_bias RUN --json
+    out/selection-bias/RUN.json`` wrote (the thesis's best-of-DSMC-estimates protocol against
+    the exact best), in the results table's order; none where the folder has no records."""
+    records = {}
+    for path in sorted((out / "selection-bias").glob("*.json")):
+        try:
+            record = json.loads(path.read_text())
+            records[record["run"]] = record
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            raise ReportError(f"{path} is not a selection_bias record: {err}") from None
+    if not records:
+        return []
+    lines = [
+        "## The thesis's protocol against exact values",
+        "",
+        "The best of DSMC estimates (eps_err = kappa = 0.05) over every snapshot and seed, against "
+        "the exact best (`python -m experiments.selection_bias`); from kept results the spread is "
+        "an upper bound.",
+        "",
+        "| agent | map | from | snapshots x seeds | exact best | the protocol once (the exact value it picks) "
+        "| resampled: mean (5th-95th) | exact value picked, mean | bias |",
+        "|" + "---|" * 9,
+    ]
+    for row in rows:
+        record = records.get(run_slug(row["agent"], row["map"], float(row["noise"])))
+        if record is None:
+            continue
+        drawn, again = record.get("drawn"), record["resampled"]
+        once = f"{drawn['protocol']:.3f} ({drawn['picked_exact']:.3f})" if drawn else "-"
+        lines.append(
+            f"| {row['agent']} | {row['map']} | {record['source']} | {record['snapshots']} x "
+            f"{len(record['seeds'])} | {record['exact_best']:.3f} | {once} | {again['protocol_mean']:.3f} "
+            f"({again['protocol_p5']:.3f}-{again['protocol_p95']:.3f}) | {again['picked_exact_mean']:.3f} "
+            f"| {_f(again['bias_mean'])} |"
+        )
+    return lines + [""]
+
+
 def build_report(out: Path) -> Path:
     """Draw every figure of the results folder ``out`` and write ``out/report.md``."""
     out = Path(out)
@@ -290,6 +334,7 @@ def build_report(out: Path) -> Path:
         f"![initial variance]({_bars(out, rows, maps, 'initial_var', 'initial return variance', folder, 'initial_var')})",
         "",
     ]
+    lines += selection_bias_lines(out, rows)
     lines += ["## Learning curves", ""]
     for map_name in maps:
         lines += [f"![curves {map_name}]({_curves(out, rows, map_name, folder)})", ""]

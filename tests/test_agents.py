@@ -40,9 +40,10 @@ def _best_start_grp(config, key=0):
 
 
 def test_dqn_learns_and_seeds_differ(env):
-    best, carry, records = _best_start_grp(_config(5000, dqn=DQNConfig(eps_decay=0.995, capacity=1 << 18)))
+    # 3,000 episodes: each seed's best 0.90-0.96 for keys 0, 1, 2 (measured)
+    best, carry, records = _best_start_grp(_config(3000, dqn=DQNConfig(eps_decay=0.995, capacity=1 << 18)))
     assert best.max() >= 0.9, best
-    assert records["discounted_return"].shape == (2, 5000)
+    assert records["discounted_return"].shape == (2, 3000)
     assert not np.array_equal(records["discounted_return"][0], records["discounted_return"][1])
     assert float(carry.learner.epsilon[0]) == pytest.approx(0.05)
     considered = np.asarray(carry.learner.considered).reshape(2, *env.track.shape)
@@ -51,8 +52,8 @@ def test_dqn_learns_and_seeds_differ(env):
 
 
 def test_dqnpr_learns(env):
-    config = _config(3000, seeds=4, learner="dqnpr", dqn=DQNConfig(eps_decay=0.995, capacity=1 << 18))
-    best, carry, _ = _best_start_grp(config)  # DQNPR varies more by seed
+    config = _config(3000, seeds=2, learner="dqnpr", dqn=DQNConfig(eps_decay=0.995, capacity=1 << 18))
+    best, carry, _ = _best_start_grp(config)  # DQNPR varies more by seed: 0.89-0.97 (8 seeds, keys 0, 1)
     assert best.max() >= 0.9, best
     leaves = np.asarray(rb.priorities(jax.tree.map(lambda x: x[0], carry.learner.replay)))
     size = int(carry.learner.replay.size[0])

@@ -119,7 +119,9 @@ def test_a_seed_does_not_depend_on_the_seeds_beside_it(method):
     lengths = sum(int(r.records["length"].sum()) for r in together)
     assert sum(r.useful_steps for r in together) == lengths  # every step taken is counted once
     computed = sum(r.computed_steps for r in together)
-    assert lengths <= computed < lengths / 0.95, (lengths, computed)
+    # no seed waits for another; one done with the run is computed (still) until the others
+    # finish their last call, here at most half of a 100-episode call of one seed in three
+    assert lengths <= computed < lengths / 0.9, (lengths, computed)
 
 
 @pytest.mark.parametrize("prop", ["grp", "return"])

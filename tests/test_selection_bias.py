@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from experiments import selection_bias
+from experiments import report, selection_bias
 from experiments.sweep.folder import RunFolder
 from experiments.sweep.presets import build_jobs, config_dict, job_from_record, load_preset, preset_names
 
@@ -61,6 +61,19 @@ def test_a_finished_run_is_measured_from_its_calls_and_from_its_kept_results(
     bound = json.loads(capsys.readouterr().out)
     assert bound["source"] == "curves (bound)" and "drawn" not in bound
     assert bound["exact_best_by_seed"] == pytest.approx(record["exact_best_by_seed"], abs=1e-6)
+
+    # the report renders a results folder's records as a table, and refuses a broken one
+    out = tmp_path / "results"
+    (out / "selection-bias").mkdir(parents=True)
+    row = {"agent": job.agent, "map": job.map, "noise": str(job.config.noise)}
+    assert report.selection_bias_lines(out, [row]) == []  # no records, no section
+    (out / "selection-bias" / f"{job.slug}.json").write_text(json.dumps(record))
+    table = report.selection_bias_lines(out, [row])
+    line = next(t for t in table if t.startswith(f"| {job.agent} |"))
+    assert f"| call files | 2 x 2 | {record['exact_best']:.3f} | {record['drawn']['protocol']:.3f} (" in line
+    (out / "selection-bias" / "broken.json").write_text("{")
+    with pytest.raises(report.ReportError, match="broken.json is not a selection_bias record"):
+        report.selection_bias_lines(out, [row])
 
 
 @pytest.mark.parametrize(

@@ -20,6 +20,7 @@ import pytest
 
 from agents.dqn import DQNConfig
 from dsmc.esr import Run, driver
+from experiments.report import main as report_main
 from experiments.sweep import cli
 from experiments.sweep.budget import space_memory
 from experiments.sweep.errors import SweepError
@@ -43,15 +44,19 @@ def _sweep(*args, timeout=600):
     )
 
 
-def _main(*args):
-    """The command in this process (bad input needs no subprocess): returncode, stderr."""
-    err = io.StringIO()
-    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+def _main(*args, command=cli.main):
+    """The command in this process: returncode, stdout, stderr. Only what needs a process
+    of its own (a kill, Ctrl-C, Ray, another device count) runs ``_sweep``; the rest shares
+    this worker's compiled programs (a subprocess pays 5-20 s to import and load them)."""
+    err, out = io.StringIO(), io.StringIO()
+    if command is cli.main and "--jobs" not in args:
+        args = (*args, "--jobs", "1")
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
         try:
-            code = cli.main([*args, *([] if "--jobs" in args else ["--jobs", "1"])])
+            code = command(list(args))
         except SystemExit as exit_:  # argparse's usage errors
             code = exit_.code
-    return types.SimpleNamespace(returncode=code, stderr=err.getvalue())
+    return types.SimpleNamespace(returncode=code, stdout=out.getvalue(), stderr=err.getvalue())
 
 
 def _rows(path):
@@ -124,7 +129,7 @@ def _alive(pid: int) -> bool:
 
 def test_sweep_resumes_after_sigkill_with_the_same_table(tmp_path):
     whole = tmp_path / "whole"
-    done = _sweep("--preset", str(TINY), "--out", str(whole), "--no-report")  # --jobs 1
+    done = _main("--preset", str(TINY), "--out", str(whole), "--no-report")  # --jobs 1
     assert done.returncode == 0, done.stderr
     killed = tmp_path / "killed"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -144,17 +149,15 @@ def test_sweep_resumes_after_sigkill_with_the_same_table(tmp_path):
         time.sleep(0.2)
     assert children and not any(_alive(p) for p in children)  # the workers died with the sweep
     assert not (killed / "EIDP-G_crash_single__barto-small__0.1" / "summary.json").exists()
-    again = _sweep("--preset", str(TINY), "--out", str(killed), "--no-report")
+    again = _main("--preset", str(TINY), "--out", str(killed), "--no-report")
     assert again.returncode == 0, again.stderr
     assert _rows(killed / "results.csv") == _rows(whole / "results.csv")
     # a third run skips everything and changes nothing
     before = (killed / "results.csv").read_bytes()
-    assert _sweep("--preset", str(TINY), "--out", str(killed), "--no-report").returncode == 0
+    assert _main("--preset", str(TINY), "--out", str(killed), "--no-report").returncode == 0
     assert (killed / "results.csv").read_bytes() == before
     # the report builds from the results folder
-    report = subprocess.run(
-        [sys.executable, "-m", "experiments.report", str(killed)], capture_output=True, text=True, env=env
-    )
+    report = _main(str(killed), command=report_main)
     assert report.returncode == 0, report.stderr
     text = (killed / "report.md").read_text()
     assert "figures/initial_grp.png" in text and (killed / "figures" / "initial_grp.pdf").exists()
@@ -226,9 +229,7 @@ def test_ray_executor_on_a_local_cluster(tmp_path):
 
 
 def test_dry_run_prints_the_grid_and_a_measured_estimate(tmp_path):
-    result = _sweep(
-        "--preset", str(TINY), "--out", str(tmp_path / "o"), "--dry-run", "--jobs", "1", timeout=300
-    )
+    result = _main("--preset", str(TINY), "--out", str(tmp_path / "o"), "--dry-run")
     assert result.returncode == 0, result.stderr
     lines = result.stdout.splitlines()
     assert lines[0].split()[:2] == ["agent", "map"]
@@ -257,7 +258,7 @@ def _divergent_preset(tmp_path, lr="1.0e12", extra=""):
 def test_a_diverged_run_stops_with_a_clear_error_and_keeps_its_calls(tmp_path):
     out = tmp_path / "out"
     # one run at a time (_sweep's default): the second run must not have started when the first stops
-    result = _sweep("--preset", str(_divergent_preset(tmp_path)), "--out", str(out), "--no-report")
+    result = _main("--preset", str(_divergent_preset(tmp_path)), "--out", str(out), "--no-report")
     assert result.returncode == 2, result.stderr[-2000:]
     line = result.stderr.strip().splitlines()[-1]
     assert re.match(
@@ -272,7 +273,7 @@ def test_a_diverged_run_stops_with_a_clear_error_and_keeps_its_calls(tmp_path):
     assert not (out / "results.csv").exists()  # no row of zeros
     # a changed configuration restarts the stopped run and finishes
     fixed = _divergent_preset(tmp_path, lr="8.0e-4")
-    again = _sweep("--preset", str(fixed), "--out", str(out), "--no-report")
+    again = _main("--preset", str(fixed), "--out", str(out), "--no-report")
     assert again.returncode == 0, again.stderr[-2000:]
     assert {r["agent"] for r in _rows(out / "results.csv")} == {"DQN", "EIDP-G crash single"}
     assert not list(out.glob("*/checkpoint.pkl"))  # a finished run leaves no checkpoint behind
@@ -343,7 +344,7 @@ def test_a_changed_track_is_not_resumed_and_progress_shows_off_a_terminal(tmp_pa
         '[dqn]\nbatch_size = 64\n[[agents]]\nname = "DQN"\nlearner = "dqn"\nmethod = "none"\n'
     )
     out = tmp_path / "out"
-    first = _sweep("--preset", str(preset), "--out", str(out), "--no-report", "--episodes", "100")
+    first = _main("--preset", str(preset), "--out", str(out), "--no-report", "--episodes", "100")
     assert first.returncode == 0, first.stderr[-2000:]
     # off a terminal: a line per phase and per finished call, not one line at the very end
     lines = first.stderr.splitlines()
@@ -355,7 +356,7 @@ def test_a_changed_track_is_not_resumed_and_progress_shows_off_a_terminal(tmp_pa
     (run,) = out.glob("DQN__*")
     (run / "summary.json").unlink()  # as if the run were unfinished
     track.write_text("dim: 3 12\nxxxxxxxxxxxx\ns.........xg\nxxxxxxxxxxxx\n")
-    again = _sweep("--preset", str(preset), "--out", str(out), "--no-report", "--episodes", "100")
+    again = _main("--preset", str(preset), "--out", str(out), "--no-report", "--episodes", "100")
     assert (
         again.returncode == 2
         and "error: the track" in again.stderr
@@ -397,16 +398,8 @@ def test_a_missing_preset_file_says_so_and_layer_sizes_are_read(tmp_path):
 
 
 def test_an_unreachable_ray_address_is_a_clear_error(tmp_path):
-    result = _sweep(
-        "--preset",
-        str(TINY),
-        "--out",
-        str(tmp_path / "o"),
-        "--executor",
-        "ray",
-        "--address",
-        "127.0.0.1:1",
-        timeout=120,
+    result = _main(
+        "--preset", str(TINY), "--out", str(tmp_path / "o"), "--executor", "ray", "--address", "127.0.0.1:1"
     )
     assert (
         result.returncode == 2
@@ -427,8 +420,8 @@ def test_one_table_per_folder_a_lock_and_corrupt_files(tmp_path):
         TINY.read_text().split("[[agents]]")[0] + "[[agents]]" + TINY.read_text().split("[[agents]]")[2]
     )
     short = ["--no-report", "--episodes", "200"]
-    assert _sweep("--preset", str(dqn_only), "--out", str(out), *short).returncode == 0
-    second = _sweep("--preset", str(eidp_only), "--out", str(out), *short)
+    assert _main("--preset", str(dqn_only), "--out", str(out), *short).returncode == 0
+    second = _main("--preset", str(eidp_only), "--out", str(out), *short)
     assert second.returncode == 0, second.stderr[-2000:]
     assert [r["agent"] for r in _rows(out / "results.csv")] == [
         "DQN",
@@ -455,21 +448,17 @@ def test_one_table_per_folder_a_lock_and_corrupt_files(tmp_path):
     (run / "checkpoint.pkl").write_bytes(b"garbage")
     corrupt = _main("--preset", str(dqn_only), "--out", str(out), *short)
     assert corrupt.returncode == 2 and "checkpoint.pkl is corrupt" in corrupt.stderr
-    restarted = _sweep(
+    restarted = _main(
         "--preset", str(dqn_only), "--out", str(out), *short, "--restart-run", "DQN__barto-small__0.1"
     )
     assert restarted.returncode == 0, restarted.stderr[-2000:]
     assert [r["agent"] for r in _rows(out / "results.csv")] == ["DQN", "EIDP-G crash single"]
     # the report refuses a hand-edited table with a line
     (out / "results.csv").write_text("agent,map\nDQN,barto-small\n")
-    report = subprocess.run(
-        [sys.executable, "-m", "experiments.report", str(out)], capture_output=True, text=True
-    )
+    report = _main(str(out), command=report_main)
     assert report.returncode == 2 and "lacks the columns method, initial_grp" in report.stderr
     (out / "results.csv").write_text("")
-    report = subprocess.run(
-        [sys.executable, "-m", "experiments.report", str(out)], capture_output=True, text=True
-    )
+    report = _main(str(out), command=report_main)
     assert report.returncode == 2 and "holds no runs" in report.stderr
 
 

@@ -70,11 +70,13 @@ class SeedCall:
 
 @dataclasses.dataclass
 class RunState:
-    """A run between jitted calls: the seeds still training (``loop``, one row each, seed
-    ``rows[i]``), the final state of the seeds that are done, where each seed is in the
-    plan, the results of calls some seeds have not finished yet, and the work counters."""
+    """A run between jitted calls: every seed's loop state (``loop``, one row each, seed
+    ``rows[i]``; a seed done with the run stays in the batch without moving, so that the
+    batch keeps its shape and its compiled program), the final state of the seeds that are
+    done, where each seed is in the plan, the results of calls some seeds have not
+    finished yet, and the work counters."""
 
-    loop: loop.LoopState | None
+    loop: loop.LoopState
     rows: list[int]
     done: dict[int, loop.LoopState]
     position: dict[int, int]  # seed -> index of the planned call it is in
@@ -225,9 +227,8 @@ class Run:
 
     def all_seeds(self, state: RunState) -> loop.LoopState:
         """Every seed's loop state, in seed order (the done ones and any still training)."""
-        rows = dict(state.done)
-        for i, seed in enumerate(state.rows):
-            rows[seed] = _take(state.loop, [i])
+        rows = {seed: _take(state.loop, [i]) for i, seed in enumerate(state.rows) if seed not in state.done}
+        rows |= state.done
         return _stack([rows[s] for s in sorted(rows)])
 
     def checkpoint(self, state: RunState) -> Checkpoint:
@@ -252,11 +253,13 @@ class Run:
         for call, seed, result in ckpt.pending:
             pending.setdefault(int(call), {})[int(seed)] = result
         n_calls = len(self.plan())
-        rows = [i for i, s in enumerate(seeds) if position[s] < n_calls]
         emitted, useful, computed = (int(x) for x in ckpt.work)
+        state = ckpt.seeds
+        if self.config.shard_seeds:
+            state = loop.shard_seeds(state, len(seeds))
         return RunState(
-            loop=_take(ckpt.seeds, rows) if rows else None,
-            rows=[seeds[i] for i in rows],
+            loop=state,
+            rows=seeds,
             done={s: _take(ckpt.seeds, [i]) for i, s in enumerate(seeds) if position[s] == n_calls},
             position=position,
             pending=pending,
@@ -271,7 +274,8 @@ class Run:
         once every seed has finished the call; ``state`` is updated in place (checkpoint it
         in the consumer). Seeds never wait: each jitted call steps until some seed reaches
         the end of its current planned call; that seed's results are kept and it goes on;
-        a seed done with the run leaves the batch."""
+        a seed done with the run stays in the batch without moving (one program for the
+        whole run, where a smaller batch would compile another)."""
         plan = self.plan()
         while state.emitted < len(plan):
             if all(state.position[s] > state.emitted for s in state.position):
@@ -290,27 +294,25 @@ class Run:
         return state
 
     def _step(self, state: RunState, plan: list[Call]) -> None:
-        """One jitted call over the seeds still training, and the bookkeeping after it."""
-        target = np.array([plan[state.position[s]].end for s in state.rows], np.int32)
+        """One jitted call over the seeds still training (a seed done with the run has its
+        own episode count as its target: it does not move), and the bookkeeping after it."""
+        parked = np.array([state.position[s] == len(plan) for s in state.rows])
+        target = np.array([plan[min(state.position[s], len(plan) - 1)].end for s in state.rows], np.int32)
         steps_before = int(np.asarray(state.loop.steps).sum())
         state.loop, chunks = self._advance(state.loop, jnp.asarray(target))
         episodes = np.asarray(state.loop.episodes)
         state.useful += int(np.asarray(state.loop.steps).sum()) - steps_before
         state.computed += int(chunks) * self.learner.update_every * len(state.rows)
-        finished_call = episodes >= target
+        finished_call = (episodes >= target) & ~parked
         snapshot = self._snapshot(state.loop.learner) if finished_call.any() else None
         for i in np.flatnonzero(finished_call):
             seed, call = state.rows[i], state.position[state.rows[i]]
             state.pending.setdefault(call, {})[seed] = self._seed_results(state.loop, i, plan[call], snapshot)
             state.position[seed] = call + 1
         state.loop = self._reset_metrics(state.loop, jnp.asarray(finished_call))
-        leaving = [i for i, s in enumerate(state.rows) if state.position[s] == len(plan)]
-        if leaving:  # a seed done with the run leaves the batch: the others do not carry it
-            staying = [i for i in range(len(state.rows)) if i not in leaving]
-            for i in leaving:
+        for i in np.flatnonzero(finished_call):  # its final state, before the others go on
+            if state.position[state.rows[i]] == len(plan):
                 state.done[state.rows[i]] = _take(state.loop, [i])
-            state.loop = _take(state.loop, staying) if staying else None
-            state.rows = [state.rows[i] for i in staying]
 
     def _reset_metrics_impl(self, s: loop.LoopState, mask: jax.Array) -> loop.LoopState:
         def one(learner_state, m):
