@@ -232,7 +232,8 @@ def read_rows(table: Path) -> list[dict]:
     return rows
 
 
-def _f(x: float) -> str:
+def _signed(x: float) -> str:
+    """A bias to 3 places with its sign; a zero one without."""
     return f"{x:+.3f}" if round(x, 3) else "0.000"
 
 
@@ -270,7 +271,7 @@ def selection_bias_lines(out: Path, rows: list[dict]) -> list[str]:
             f"| {row['agent']} | {row['map']} | {record['source']} | {record['snapshots']} x "
             f"{len(record['seeds'])} | {record['exact_best']:.3f} | {once} | {again['protocol_mean']:.3f} "
             f"({again['protocol_p5']:.3f}-{again['protocol_p95']:.3f}) | {again['picked_exact_mean']:.3f} "
-            f"| {_f(again['bias_mean'])} |"
+            f"| {_signed(again['bias_mean'])} |"
         )
     return lines + [""]
 
