@@ -12,7 +12,9 @@ never a select computed on every step). But no seed waits for another:
   vmapped, so a real branch: a stage costs once per seed-stage);
 - a jitted call (``advance``) ends as soon as any seed reaches its ``target`` (its next
   snapshot boundary); the others are mid-episode and go on in the next call;
-- the driver (``dsmc.esr.Run``) takes finished seeds out of the batch.
+- a seed already at its target does not move and does not end a call: it stays in the
+  batch, so a run's seeds make one program, until the driver (``dsmc.esr.Run``) has
+  handed out its last call.
 
 Per chunk of K steps, one fused PRNG call (``sampling.split_words``) draws every uniform
 the steps need and the update's words, and the K transitions reach the learner (and the
@@ -36,6 +38,7 @@ import numpy as np
 from flax import struct
 
 from agents import sampling
+from agents.starts import Starts
 from racetrack_jax import EnvParams, EnvState, Racetrack
 
 RECORD_DTYPES = {
@@ -132,41 +135,6 @@ class Transition:
     next_vel: jax.Array
     outcome: jax.Array  # env outcome after the step (racetrack_jax.RUNNING, ...)
     region: jax.Array | None  # start region of the episode (caller's label); None when sampled
-
-
-@struct.dataclass
-class Starts:
-    """Start regions of one seed: an episode draws a region with probability ``prob``
-    (``cdf`` is its running sum) and starts in its state; transitions are stored with the
-    region's ``priority`` (EPR)."""
-
-    pos: jax.Array  # int32[R, 2]
-    vel: jax.Array  # int32[R, 2]
-    prob: jax.Array  # float32[R], sums to 1
-    priority: jax.Array  # float32[R]
-    cdf: jax.Array  # float32[R]
-
-    def with_prob(self, prob: jax.Array) -> Starts:
-        return self.replace(prob=prob, cdf=jnp.cumsum(prob, -1))
-
-
-def make_starts(pos, vel, prob, priority) -> Starts:
-    prob = jnp.asarray(prob, jnp.float32)
-    return Starts(
-        pos=jnp.asarray(pos, jnp.int32),
-        vel=jnp.asarray(vel, jnp.int32),
-        prob=prob,
-        priority=jnp.asarray(priority, jnp.float32),
-        cdf=jnp.cumsum(prob, -1),
-    )
-
-
-def default_starts(env: Racetrack, params: EnvParams) -> Starts:
-    """The task's own initial distribution: start cells at rest, or every free cell at
-    rest with random restart (the same distribution as ``Racetrack.reset``)."""
-    cells = env.track.free_cells if bool(params.random_start) else env.track.start_cells
-    n = len(cells)
-    return make_starts(cells, np.zeros_like(cells), np.full(n, 1.0 / n), np.ones(n))
 
 
 @struct.dataclass

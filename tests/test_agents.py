@@ -9,9 +9,10 @@ import dsmc
 from agents import replay as rb
 from agents import sampling
 from agents.dqn import DQN, DQNConfig
-from agents.loop import Spec, Transition, advance, default_starts, init_state, make_starts
+from agents.loop import Spec, Transition, advance, init_state
 from agents.ppo import PPO, PPOConfig
 from agents.rnd import RND
+from agents.starts import default_starts, make_starts
 from dsmc.esr import RunConfig, StageConfig, seed_policy, start_grp_curves, train
 from racetrack_jax import EnvParams, Racetrack, load_track
 

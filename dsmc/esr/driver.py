@@ -1,15 +1,14 @@
 """The run driver: one training run, plain or with DSMC stages, planned as calls that end
 at snapshot boundaries (and at W and the selection points), stepped by jitted calls of the
 seed-vmapped loop (``agents.loop``), handed out one call at a time once every seed has
-finished it (``Run.calls`` / ``Run.run``); the one divergence policy; ``train`` and
-``start_grp_curves``, the two ways to run a config whole.
+finished it (``Run.calls`` / ``Run.run``); ``train`` and ``start_grp_curves``, the two
+ways to run a config whole (with ``dsmc.esr.divergence``'s policy).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 from collections.abc import Callable, Iterator
 
 import jax
@@ -21,7 +20,9 @@ import dsmc
 from agents import loop
 from agents.dqn import DQN
 from agents.ppo import PPO
+from agents.starts import Starts, make_starts
 from dsmc.esr.config import RunConfig
+from dsmc.esr.divergence import watch_divergence
 from dsmc.esr.hooks import ESRHooks
 from racetrack_jax import Racetrack, load_track
 
@@ -106,43 +107,6 @@ def _stack(rows: list):
     return jax.tree.map(lambda *xs: jnp.concatenate(xs), *rows)
 
 
-class DivergenceError(RuntimeError):
-    """A seed's learner went non-finite; the message names the seed, call and values."""
-
-    def __init__(self, seed: int, index: int, call: Call, what: str):
-        self.seed, self.index, self.call, self.what = seed, index, call, what
-        super().__init__(f"seed {seed} diverged in call {index} (episodes {call.start}-{call.end}): {what}")
-
-
-def diverged(records: dict) -> dict[int, str]:
-    """{seed: what went non-finite} from a call's diagnostics (empty when all are finite)."""
-    if "params_finite" not in records:
-        return {}
-    out = {}
-    for seed, ok in enumerate(np.asarray(records["params_finite"])):
-        loss, q = float(records["loss"][seed]), float(records["q_abs_max"][seed])
-        what = [name for name, bad in (("network parameters", not ok), ("loss", not math.isfinite(loss)),
-                                       ("max |Q|", not math.isfinite(q))) if bad]  # fmt: skip
-        if what:
-            out[seed] = f"non-finite {', '.join(what)} (mean loss {loss:.3g}, max |Q| {q:.3g})"
-    return out
-
-
-def watch_divergence(records: dict, index: int, call: Call, action: str, marked: dict[int, int]) -> list[str]:
-    """The one divergence policy: a seed whose learner went non-finite in call ``index``
-    raises DivergenceError (``action`` "stop") or is marked with its first such call in
-    ``marked`` ("mark"; it trains on and is left out of the best snapshot). Returns the
-    descriptions of the newly marked seeds."""
-    news = []
-    for seed, what in diverged(records).items():
-        if action == "stop":
-            raise DivergenceError(seed, index, call, what)
-        if seed not in marked:
-            marked[seed] = index
-            news.append(str(DivergenceError(seed, index, call, what)))
-    return news
-
-
 class Run:
     """Builds the environment, learner, ESR hooks and jitted calls of a RunConfig, and
     drives them."""
@@ -215,9 +179,9 @@ class Run:
             state = loop.shard_seeds(state, len(seeds))
         return RunState(loop=state, rows=seeds, done={}, position=dict.fromkeys(seeds, 0), pending={})
 
-    def _plain_starts(self) -> loop.Starts:
+    def _plain_starts(self) -> Starts:
         n = self.n_orig
-        return loop.make_starts(
+        return make_starts(
             self.original_pos, np.zeros_like(self.original_pos), np.full(n, 1.0 / n), np.ones(n)
         )
 

@@ -20,6 +20,7 @@ import numpy as np
 from flax import struct
 
 from agents import loop
+from agents.starts import Starts, make_starts
 from dsmc.esr.config import RunConfig
 from dsmc.esr.pseudo import Candidates, PseudoSet, PseudoStates, distance_quantiles
 from dsmc.esr.stages import Evaluator, PseudoStarts, StageConfig, psi_of, refresh_starts
@@ -125,7 +126,7 @@ class ESRHooks:
             self.pseudo = PseudoStates(ctx, self.budget, self.n_sets)
         self.observer = None if self.pseudo is None else CandidateObserver(self.pseudo)
 
-    def initial_starts(self) -> loop.Starts:
+    def initial_starts(self) -> Starts:
         """The originals with their task probabilities, and B empty pseudo slots."""
         n = self.n_orig + self.budget
         pos = np.zeros((n, 2), np.int32)
@@ -136,7 +137,7 @@ class ESRHooks:
         priority = np.ones_like(prob)
         if stage.needs_region_priorities:  # before the first evaluation, E = 0 everywhere
             priority[:] = (1 + stage.eps_p) ** stage.alpha
-        return loop.make_starts(pos, np.zeros_like(pos), prob, priority)
+        return make_starts(pos, np.zeros_like(pos), prob, priority)
 
     def init(self, key: jax.Array) -> ESRState:
         n_blocks = self.config.episodes // self.block + 1
@@ -158,7 +159,7 @@ class ESRHooks:
             ),
         )
 
-    def _refreshed_starts(self, esr: ESRState, starts: loop.Starts) -> loop.Starts:
+    def _refreshed_starts(self, esr: ESRState, starts: Starts) -> Starts:
         pseudo = None
         if self.pseudo is not None:
             state = jnp.maximum(esr.pseudo.states, 0)

@@ -246,7 +246,7 @@ class PseudoStarts:
 
 
 def refresh_starts(cfg: StageConfig, starts, e_orig, pseudo: PseudoStarts | None = None):
-    """The start table (``agents.loop.Starts``) after a stage; ``pseudo`` for EIDP / EPRP."""
+    """The start table (``agents.starts.Starts``) after a stage; ``pseudo`` for EIDP / EPRP."""
     beta = jnp.full(e_orig.shape[0], 1.0 / e_orig.shape[0])  # beta: uniform over the originals
     return START_RULES[cfg.method](cfg, starts, e_orig, beta, pseudo)
 

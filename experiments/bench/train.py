@@ -22,8 +22,9 @@ import optax
 
 from agents import replay as rb
 from agents.dqn import DQN, DQNConfig, td_loss
-from agents.loop import Spec, advance, default_starts, init_state
+from agents.loop import Spec, advance, init_state
 from agents.ppo import PPO, PPOConfig
+from agents.starts import default_starts
 from experiments.bench.harness import interleaved, kernels_per_iteration, median_ratio
 from racetrack_jax import EnvParams, Racetrack, load_track
 
