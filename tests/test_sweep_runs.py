@@ -1,0 +1,342 @@
+"""Running a sweep: resuming after a kill or Ctrl-C, executors, divergence, the folder's
+lock and corrupt files, collecting finished runs."""
+
+import dataclasses
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from sweep_helpers import ROOT, TINY, csv_rows, sweep_main, sweep_process
+
+from agents.dqn import DQNConfig
+from dsmc.esr import Run, driver
+from experiments.report import main as report_main
+from experiments.sweep.errors import SweepError
+from experiments.sweep.folder import FolderLock, RunFolder
+from experiments.sweep.presets import build_jobs, load_preset
+from experiments.sweep.runner import run_job
+from racetrack_jax import FunctionPolicy, Racetrack, load_track
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/status").read_text().split("State:")[1].split()[0]
+    except (FileNotFoundError, IndexError):
+        return False
+    return state != "Z"  # a zombie has died
+
+
+def test_sweep_resumes_after_sigkill_with_the_same_table(tmp_path):
+    whole = tmp_path / "whole"
+    done = sweep_main("--preset", str(TINY), "--out", str(whole), "--no-report")  # --jobs 1
+    assert done.returncode == 0, done.stderr
+    killed = tmp_path / "killed"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen(  # two runs in two worker processes
+        [sys.executable, "-m", "experiments.sweep", "--preset", str(TINY), "--out", str(killed), "--no-report",
+         "--jobs", "2"],
+        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    deadline = time.time() + 300
+    while time.time() < deadline and not list(killed.glob("EIDP*/call-0001.npz")):
+        time.sleep(0.2)
+    children = [int(p) for p in Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()]
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    deadline = time.time() + 30
+    while time.time() < deadline and any(_alive(p) for p in children):
+        time.sleep(0.2)
+    assert children and not any(_alive(p) for p in children)  # the workers died with the sweep
+    assert not (killed / "EIDP-G_crash_single__barto-small__0.1" / "summary.json").exists()
+    again = sweep_main("--preset", str(TINY), "--out", str(killed), "--no-report")
+    assert again.returncode == 0, again.stderr
+    assert csv_rows(killed / "results.csv") == csv_rows(whole / "results.csv")
+    # a third run skips everything and changes nothing
+    before = (killed / "results.csv").read_bytes()
+    assert sweep_main("--preset", str(TINY), "--out", str(killed), "--no-report").returncode == 0
+    assert (killed / "results.csv").read_bytes() == before
+    # the report builds from the results folder
+    report = sweep_main(str(killed), command=report_main)
+    assert report.returncode == 0, report.stderr
+    text = (killed / "report.md").read_text()
+    assert "figures/initial_grp.png" in text and (killed / "figures" / "initial_grp.pdf").exists()
+    assert "figures/initial_grp_best_limit.png" in text  # one bar per strategy, its best limit
+
+
+def test_ray_executor_on_a_local_cluster(tmp_path):
+    ray = pytest.importorskip("ray")
+    context = ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        address = context.address_info["address"]
+        out = tmp_path / "ray"
+        on_ray = ["--preset", str(TINY), "--out", str(out), "--executor", "ray", "--address", address]
+        on_ray += ["--no-report", "--episodes", "200"]
+        result = sweep_process(*on_ray)
+        assert result.returncode == 0, result.stderr[-3000:]
+        rows = csv_rows(out / "results.csv")
+        assert [r["agent"] for r in rows] == ["DQN", "EIDP-G crash single"]
+        for run in out.glob("*/summary.json"):  # each run executed in a Ray worker process
+            process = json.loads(run.read_text())["process"]
+            assert process["ray_node"] and process["ray_worker"] and process["pid"] != os.getpid()
+        again = sweep_process(*on_ray)
+        assert again.returncode == 0 and csv_rows(out / "results.csv") == rows  # finished runs are skipped
+        # --jobs 2 (each run in its own local process) gives the same results and layout; the
+        # SIGKILL test compares --jobs 2 with --jobs 1
+        jobs = sweep_process(
+            "--preset", str(TINY), "--out", str(tmp_path / "jobs"), *on_ray[-3:], "--jobs", "2"
+        )
+        assert jobs.returncode == 0 and csv_rows(tmp_path / "jobs" / "results.csv") == rows
+        pids = {
+            json.loads(p.read_text())["process"]["pid"] for p in (tmp_path / "jobs").glob("*/summary.json")
+        }
+        assert len(pids) == 2  # each run in its own process
+    finally:
+        ray.shutdown()
+
+
+def _divergent_preset(tmp_path, lr="1.0e12", extra=""):
+    text = TINY.read_text().replace("capacity = 65536", f"capacity = 65536\nlr = {lr}")
+    text = text.replace("random_start = false", f"random_start = false\n{extra}")
+    path = tmp_path / "diverge.toml"
+    path.write_text(text)
+    return path
+
+
+def test_a_diverged_run_stops_with_a_clear_error_and_keeps_its_calls(tmp_path):
+    out = tmp_path / "out"
+    # one run at a time (sweep_process's default): the second run must not have started when the first stops
+    result = sweep_main("--preset", str(_divergent_preset(tmp_path)), "--out", str(out), "--no-report")
+    assert result.returncode == 2, result.stderr[-2000:]
+    line = result.stderr.strip().splitlines()[-1]
+    assert re.match(
+        r"error: run DQN__barto-small__0.1: seed \d diverged in call (\d+) \(episodes \d+-\d+\)", line
+    ), line
+    assert "non-finite network parameters" in line and "Traceback" not in result.stderr
+    call = int(re.search(r"in call (\d+)", line).group(1))
+    run = out / "DQN__barto-small__0.1"
+    kept = sorted(p.name for p in run.glob("call-*.npz"))
+    assert kept == [f"call-{i:04d}.npz" for i in range(call)]  # the finished calls, none after
+    assert (run / "diverged.json").exists() and not (run / "summary.json").exists()
+    assert not (out / "results.csv").exists()  # no row of zeros
+    # a changed configuration restarts the stopped run and finishes
+    fixed = _divergent_preset(tmp_path, lr="8.0e-4")
+    again = sweep_main("--preset", str(fixed), "--out", str(out), "--no-report")
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert {r["agent"] for r in csv_rows(out / "results.csv")} == {"DQN", "EIDP-G crash single"}
+    assert not list(out.glob("*/checkpoint.pkl"))  # a finished run leaves no checkpoint behind
+
+
+def test_mark_masks_diverged_seeds_out_of_the_best_snapshot(tmp_path, monkeypatch):
+    """With on_divergence = "mark" a diverged seed trains on, is logged, and its snapshots
+    are never chosen; the results row names it."""
+    preset = _divergent_preset(tmp_path, lr="8.0e-4", extra='on_divergence = "mark"')
+    job = build_jobs(load_preset(str(preset)), episodes=200)[0]
+    calls = []
+
+    def seed0_diverges_from_call_1(records):
+        calls.append(1)
+        return {0: "non-finite network parameters (test)"} if len(calls) >= 2 else {}
+
+    monkeypatch.setattr(driver, "diverged", seed0_diverges_from_call_1)
+    summary = run_job(job, tmp_path / "out")
+    assert summary["row"]["diverged_seeds"] == "0" and summary["row"]["best_seed"] == 1
+    assert summary["diverged_seeds"] == [0] and list(summary["best_by_seed"]) == ["1"]
+    log = (tmp_path / "out" / job.slug / "log.txt").read_text()
+    assert "marked: seed 0 diverged in call 1" in log
+
+
+def test_train_marks_or_stops_on_divergence():
+    from dsmc.esr import DivergenceError, RunConfig, StageConfig, train
+
+    config = RunConfig(
+        map="barto-small", episodes=200, seeds=2, snapshot_every=100, stage=StageConfig(L=100),
+        dqn=DQNConfig(lr=1e12, batch_size=64), on_divergence="mark",
+    )  # fmt: skip
+    _, records = train(config, jax.random.key(0))
+    assert records["diverged_seeds"] == [0, 1]
+    assert records["discounted_return"].shape == (2, 200)  # marked seeds train to the end
+    assert not records["calls"][-1]["params_finite"].any() and records["calls"][0]["loss"].shape == (2,)
+    with pytest.raises(
+        DivergenceError, match=r"seed 0 diverged in call 0 \(episodes 0-100\): non-finite network"
+    ):
+        train(dataclasses.replace(config, on_divergence="stop"), jax.random.key(0))
+    normal = dataclasses.replace(config, dqn=DQNConfig(batch_size=64), on_divergence="stop")
+    _, records = train(normal, jax.random.key(0))
+    assert records["diverged_seeds"] == [] and all(c["params_finite"].all() for c in records["calls"])
+    assert all(np.isfinite(c["loss"]).all() and (c["q_abs_max"] > 0).all() for c in records["calls"])
+
+
+def test_a_changed_track_is_not_resumed_and_progress_shows_off_a_terminal(tmp_path):
+    track = tmp_path / "strip.track"
+    track.write_text("dim: 3 12\nxxxxxxxxxxxx\ns..........g\nxxxxxxxxxxxx\n")
+    preset = tmp_path / "strip.toml"
+    preset.write_text(
+        f'episodes = 200\nseeds = 1\nsnapshot_every = 100\n[[maps]]\nname = "{track}"\nnoise = 0.0\n'
+        '[dqn]\nbatch_size = 64\n[[agents]]\nname = "DQN"\nlearner = "dqn"\nmethod = "none"\n'
+    )
+    out = tmp_path / "out"
+    first = sweep_main("--preset", str(preset), "--out", str(out), "--no-report", "--episodes", "100")
+    assert first.returncode == 0, first.stderr[-2000:]
+    # off a terminal: a line per phase and per finished call, not one line at the very end
+    lines = first.stderr.splitlines()
+    assert any(line.endswith("strip.track: training") for line in lines), first.stderr
+    assert any("strip.track: 100/100 episodes" in line for line in lines)
+    assert any("final evaluation (exact)" in line for line in lines) and any(
+        "done: initial GRP" in line for line in lines
+    )
+    (run,) = out.glob("DQN__*")
+    (run / "summary.json").unlink()  # as if the run were unfinished
+    track.write_text("dim: 3 12\nxxxxxxxxxxxx\ns.........xg\nxxxxxxxxxxxx\n")
+    again = sweep_main("--preset", str(preset), "--out", str(out), "--no-report", "--episodes", "100")
+    assert (
+        again.returncode == 2
+        and "error: the track" in again.stderr
+        and "changed since the run" in again.stderr
+    )
+
+
+def test_an_unreachable_ray_address_is_a_clear_error(tmp_path):
+    result = sweep_main(
+        "--preset", str(TINY), "--out", str(tmp_path / "o"), "--executor", "ray", "--address", "127.0.0.1:1"
+    )
+    assert (
+        result.returncode == 2
+        and "error: --address 127.0.0.1:1: no Ray cluster answers there" in result.stderr
+    )
+    assert not list((tmp_path / "o").glob("*/config.json"))  # nothing ran locally instead
+
+
+def test_one_table_per_folder_a_lock_and_corrupt_files(tmp_path):
+    out = tmp_path / "out"
+    dqn_only = tmp_path / "dqn.toml"
+    dqn_only.write_text(
+        TINY.read_text().split("[[agents]]")[0]
+        + '[[agents]]\nname = "DQN"\nlearner = "dqn"\nmethod = "none"\n'
+    )
+    eidp_only = tmp_path / "eidp.toml"
+    eidp_only.write_text(
+        TINY.read_text().split("[[agents]]")[0] + "[[agents]]" + TINY.read_text().split("[[agents]]")[2]
+    )
+    short = ["--no-report", "--episodes", "200"]
+    assert sweep_main("--preset", str(dqn_only), "--out", str(out), *short).returncode == 0
+    second = sweep_main("--preset", str(eidp_only), "--out", str(out), *short)
+    assert second.returncode == 0, second.stderr[-2000:]
+    assert [r["agent"] for r in csv_rows(out / "results.csv")] == [
+        "DQN",
+        "EIDP-G crash single",
+    ]  # both commands' runs
+    # a second sweep on a locked folder fails at once, naming the holder
+    with FolderLock(out):
+        locked = sweep_main("--preset", str(dqn_only), "--out", str(out), *short)
+    assert (
+        locked.returncode == 2 and f"another sweep (pid {os.getpid()}) is running on {out}" in locked.stderr
+    )
+    # corrupt state names its file and the way out
+    (out / "sweep.json").write_text("{ not json")
+    broken = sweep_main("--preset", str(dqn_only), "--out", str(out), *short)
+    assert broken.returncode == 2 and f"{out / 'sweep.json'} is corrupt or unreadable" in broken.stderr
+    (out / "sweep.json").unlink()
+    run = out / "DQN__barto-small__0.1"
+    (run / "summary.json").unlink()  # unfinished again: it resumes from its checkpoint...
+    other = Run(build_jobs(load_preset(str(TINY)), episodes=200)[1].config)  # another run's state
+    RunFolder(out, run.name).save_checkpoint(other.checkpoint(other.init(jax.random.key(0))), {})
+    mismatch = sweep_main("--preset", str(dqn_only), "--out", str(out), *short)
+    assert mismatch.returncode == 2 and "does not match this run's state" in mismatch.stderr
+    assert "--restart-run DQN__barto-small__0.1" in mismatch.stderr and "Traceback" not in mismatch.stderr
+    (run / "checkpoint.pkl").write_bytes(b"garbage")
+    corrupt = sweep_main("--preset", str(dqn_only), "--out", str(out), *short)
+    assert corrupt.returncode == 2 and "checkpoint.pkl is corrupt" in corrupt.stderr
+    restarted = sweep_main(
+        "--preset", str(dqn_only), "--out", str(out), *short, "--restart-run", "DQN__barto-small__0.1"
+    )
+    assert restarted.returncode == 0, restarted.stderr[-2000:]
+    assert [r["agent"] for r in csv_rows(out / "results.csv")] == ["DQN", "EIDP-G crash single"]
+    # the report refuses a hand-edited table with a line
+    (out / "results.csv").write_text("agent,map\nDQN,barto-small\n")
+    report = sweep_main(str(out), command=report_main)
+    assert report.returncode == 2 and "lacks the columns method, initial_grp" in report.stderr
+    (out / "results.csv").write_text("")
+    report = sweep_main(str(out), command=report_main)
+    assert report.returncode == 2 and "holds no runs" in report.stderr
+
+
+def test_missing_call_files_are_found_at_resume(tmp_path, finished_tiny_run):
+    out, job = tmp_path / "out", finished_tiny_run.job
+    run = out / job.slug
+    shutil.copytree(finished_tiny_run.folder, run)
+    (run / "summary.json").unlink()
+    assert not (run / "checkpoint.pkl").exists()  # a finished run left none; make an unfinished one
+    plan_run = Run(job.config)
+    state = plan_run.init(jax.random.key(0))
+    state.emitted = 2
+    state.position = dict.fromkeys(state.position, 2)
+    RunFolder(out, job.slug).save_checkpoint(plan_run.checkpoint(state), {})
+    (run / "call-0001.npz").unlink()
+    with pytest.raises(SweepError, match=r"call-0001.npz is missing; run again with --restart-run"):
+        run_job(job, out)
+
+
+def test_ctrl_c_stops_with_one_line(tmp_path):
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    out = tmp_path / "interrupted"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "experiments.sweep", "--preset", str(TINY), "--no-report", "--out", str(out)],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    deadline = time.time() + 300
+    while time.time() < deadline and not list(out.glob("DQN*/call-0000.npz")):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == 130, stderr[-2000:]
+    assert stderr.strip().splitlines()[-1].startswith("stopped: run the same command again to resume")
+    assert "Traceback" not in stderr
+
+
+def test_a_statistical_global_evaluation_reports_its_progress(monkeypatch):
+    from experiments import evaluate
+
+    told = []
+    report = evaluate._tenths(told.append, "global", every_s=1e9)
+    for done in range(0, 101, 4):  # 4 states a batch
+        report(done, 100)
+    assert told == [f"global: {n:,} of 100 cells" for n in (12, 20, 32, 40, 52, 60, 72, 80, 92, 100)]
+    monkeypatch.setattr(evaluate, "GLOBAL_BATCH", 8)
+    env = Racetrack(load_track("barto-small"))
+    pos = jnp.asarray(env.track.free_cells[:20])
+    policy = FunctionPolicy(lambda obs: jnp.full(obs.shape[:-1], 4))
+    lines = []
+    evaluate._values(
+        env, env.default_params, policy, pos, jnp.zeros_like(pos), "smc", jax.random.key(0),
+        lambda *told: lines.append(told),
+    )  # fmt: skip
+    assert lines == [(8, 20), (16, 20), (20, 20)]
+
+
+def test_collect_gathers_finished_runs_small_files_and_their_table(tmp_path):
+    from experiments.sweep.collect import collect
+
+    source = ROOT / "results" / "reproduction"
+    if not (source / "results.csv").exists():
+        pytest.skip("no committed results to collect")
+    copied = collect([source], tmp_path / "kept")
+    assert sorted(copied) == sorted(p.parent.name for p in source.glob("*/summary.json"))
+    for slug in copied:
+        names = {p.name for p in (tmp_path / "kept" / slug).iterdir()}
+        assert (
+            names <= set(RunFolder.KEPT) and "summary.json" in names and not any("call-" in n for n in names)
+        )
+    by_agent = lambda rows: sorted(rows, key=lambda row: (row["agent"], row["map"], row["noise"]))
+    assert by_agent(csv_rows(tmp_path / "kept" / "results.csv")) == by_agent(csv_rows(source / "results.csv"))
+    with pytest.raises(SweepError, match="no such results folder"):
+        collect([tmp_path / "absent"], tmp_path / "kept")
