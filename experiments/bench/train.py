@@ -178,8 +178,8 @@ def run(args) -> dict:
         "kernels_at_per_step": kernels["at"],
         "kernels_b_per_chunk": kernels["b"],
         "kernels_c_per_chunk_5_seeds": kernels["c"],
-        # the 5-seed run's useful fraction: the timed calls of (c), and whole runs (with the
-        # driver taking finished seeds out of the batch)
+        # the 5-seed run's useful fraction: the timed calls of (c), and whole runs (where a
+        # seed done with the run waits in the batch, computed but not useful, until the last)
         "useful_fraction_5_seeds": fractions[f"useful_fraction_none_5_seeds_{args.run_episodes}_episodes"],
         "useful_fraction_5_seeds_timed_calls": sum(u for u, _ in work) / max(sum(c for _, c in work), 1),
         **fractions,

@@ -119,8 +119,8 @@ def _train_probe(config) -> tuple[float, float, float, float, float, Run, object
     as epsilon decays, and a line fitted to their (steps, seconds) separates the cost per
     step from the cost per episode (a run's episodes are longer than any probe's:
     docs/measurements.md). The first two blocks (compilation, the U-stage) are left out, and
-    so is a block that took more than twice the median seconds per step: when a seed
-    finishes first, the batch of the others compiles anew (once per run)."""
+    so is a block that took more than twice the median seconds per step (a stall of the
+    machine; before session 13, also the recompilation when a seed finished first)."""
     run, seeds, block = Run(config), config.seeds, config.stage.block
     state = run.init(jax.random.key(0))
     steps, seconds, started = [], [], time.perf_counter()
