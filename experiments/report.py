@@ -276,11 +276,19 @@ def selection_bias_lines(out: Path, rows: list[dict]) -> list[str]:
     return lines + [""]
 
 
+def reading_order(rows: list[dict]) -> list[dict]:
+    """The rows per map (maps in the order they first appear), the baselines (method
+    ``none``) first, then the agent types by name: a folder that gathered runs of several
+    sweeps (``experiments.sweep.collect``) lists them in the order they came."""
+    maps = list(dict.fromkeys(r["map"] for r in rows))
+    return sorted(rows, key=lambda r: (maps.index(r["map"]), r["method"] != "none", r["agent"]))
+
+
 def build_report(out: Path) -> Path:
     """Draw every figure of the results folder ``out`` and write ``out/report.md``."""
     out = Path(out)
     table = out / "results.csv"
-    rows = read_rows(table)
+    rows = reading_order(read_rows(table))
     folder = out / "figures"
     folder.mkdir(parents=True, exist_ok=True)
     maps = list(dict.fromkeys(r["map"] for r in rows))
