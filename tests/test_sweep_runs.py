@@ -19,7 +19,7 @@ import pytest
 from sweep_helpers import ROOT, TINY, csv_rows, sweep_main, sweep_process
 
 from agents.dqn import DQNConfig
-from dsmc.esr import Run, driver
+from dsmc.esr import Run, divergence
 from experiments.report import main as report_main
 from experiments.sweep.errors import SweepError
 from experiments.sweep.folder import FolderLock, RunFolder
@@ -147,7 +147,7 @@ def test_mark_masks_diverged_seeds_out_of_the_best_snapshot(tmp_path, monkeypatc
         calls.append(1)
         return {0: "non-finite network parameters (test)"} if len(calls) >= 2 else {}
 
-    monkeypatch.setattr(driver, "diverged", seed0_diverges_from_call_1)
+    monkeypatch.setattr(divergence, "diverged", seed0_diverges_from_call_1)
     summary = run_job(job, tmp_path / "out")
     assert summary["row"]["diverged_seeds"] == "0" and summary["row"]["best_seed"] == 1
     assert summary["diverged_seeds"] == [0] and list(summary["best_by_seed"]) == ["1"]
