@@ -39,9 +39,13 @@ def make_starts(pos, vel, prob, priority) -> Starts:
     )
 
 
+def uniform_starts(cells) -> Starts:
+    """Each of ``cells`` (int[R, 2]) at rest, drawn with probability 1/R, priority 1."""
+    n = len(cells)
+    return make_starts(cells, np.zeros_like(cells), np.full(n, 1.0 / n), np.ones(n))
+
+
 def default_starts(env: Racetrack, params: EnvParams) -> Starts:
     """The task's own initial distribution: start cells at rest, or every free cell at
     rest with random restart (the same distribution as ``Racetrack.reset``)."""
-    cells = env.track.free_cells if bool(params.random_start) else env.track.start_cells
-    n = len(cells)
-    return make_starts(cells, np.zeros_like(cells), np.full(n, 1.0 / n), np.ones(n))
+    return uniform_starts(env.track.free_cells if bool(params.random_start) else env.track.start_cells)

@@ -20,7 +20,7 @@ import dsmc
 from agents import loop
 from agents.dqn import DQN
 from agents.ppo import PPO
-from agents.starts import Starts, make_starts
+from agents.starts import uniform_starts
 from dsmc.esr.config import RunConfig
 from dsmc.esr.divergence import watch_divergence
 from dsmc.esr.hooks import ESRHooks
@@ -170,7 +170,7 @@ class Run:
     def init(self, key: jax.Array, seeds=None) -> RunState:
         """A fresh run of ``seeds`` (default: 0 .. seeds-1; seed i uses fold_in(key, i))."""
         seeds = list(range(self.config.seeds)) if seeds is None else list(seeds)
-        starts = self.hooks.initial_starts() if self.staged else self._plain_starts()
+        starts = self.hooks.initial_starts() if self.staged else uniform_starts(self.original_pos)
         esr_init = self.hooks.init if self.staged else None
         state = loop.init_state(self.spec, key, seeds, starts, esr_init)
         if self.staged and self.config.stage.W == 0:  # the stage point at e = 0, before training
@@ -178,12 +178,6 @@ class Run:
         if self.config.shard_seeds:
             state = loop.shard_seeds(state, len(seeds))
         return RunState(loop=state, rows=seeds, done={}, position=dict.fromkeys(seeds, 0), pending={})
-
-    def _plain_starts(self) -> Starts:
-        n = self.n_orig
-        return make_starts(
-            self.original_pos, np.zeros_like(self.original_pos), np.full(n, 1.0 / n), np.ones(n)
-        )
 
     def _stage_point_before_training(self, s: loop.LoopState) -> loop.LoopState:
         esr, starts, key, episode = loop.after_boundary(self.spec, self.hooks.on_boundary, s)
