@@ -15,7 +15,7 @@ from agents import sampling
 from agents.diagnostics import LearnerMetrics, diagnostics
 from agents.loop import Transition
 from agents.networks import MLP, check_hidden, input_scale
-from racetrack_jax import N_ACTIONS, OBS_SIZE, EnvParams, Racetrack, is_terminal, outcome_reward
+from racetrack_jax import N_ACTIONS, OBS_SIZE, EnvParams, Racetrack, is_terminal, transition_reward
 from racetrack_jax.policy import GreedyPolicy
 
 REPLAY_MODES = ("uniform", "td", "region")
@@ -175,7 +175,7 @@ class DQN:
         next_obs, terminal (the environment's reward and terminal rules)."""
         obs = self.env.observation(item.pos, item.vel)
         next_obs = self.env.observation(item.next_pos, item.next_vel)
-        reward = outcome_reward(item.outcome, self.env_params)
+        reward = transition_reward(item.outcome, item.vel, item.next_vel, self.env_params)
         terminal = is_terminal(item.outcome, self.config.cap_terminal)
         return obs, item.action.astype(jnp.int32), reward, next_obs, terminal
 

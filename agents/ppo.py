@@ -15,7 +15,7 @@ from agents import sampling
 from agents.diagnostics import LearnerMetrics, diagnostics
 from agents.loop import Transition
 from agents.networks import MLP, check_hidden, input_scale
-from racetrack_jax import N_ACTIONS, OBS_SIZE, RUNNING, EnvParams, Racetrack, is_terminal, outcome_reward
+from racetrack_jax import N_ACTIONS, OBS_SIZE, RUNNING, EnvParams, Racetrack, is_terminal, transition_reward
 from racetrack_jax.policy import GreedyPolicy
 
 
@@ -138,7 +138,7 @@ class PPO:
         item, valid = state.rollout, state.valid.astype(jnp.float32)
         obs = env.observation(item.pos, item.vel)
         next_obs = env.observation(item.next_pos, item.next_vel)
-        reward = outcome_reward(item.outcome, self.env_params)
+        reward = transition_reward(item.outcome, item.vel, item.next_vel, self.env_params)
         value = self.value(state, obs)
         next_value = jnp.where(is_terminal(item.outcome, cfg.cap_terminal), 0.0, self.value(state, next_obs))
         delta = (reward + cfg.gamma * next_value - value) * valid

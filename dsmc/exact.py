@@ -27,6 +27,7 @@ from racetrack_jax import (
     EnvParams,
     Racetrack,
     dense_state_index,
+    standing_still_reward,
 )
 from racetrack_jax.policy import TablePolicy, TimedTablePolicy, as_policy, is_timed
 
@@ -200,11 +201,14 @@ class ExactValues:
         return self._at(self.var, pos, vel)
 
 
-def _move_values(outcome, succ, grp, ret, ret_sq, last, params):
-    """(GRP, E[G], E[G^2]) of the moves given their outcomes and successors' values."""
+def _move_values(outcome, succ, rows, grp, ret, ret_sq, last, params):
+    """(GRP, E[G], E[G^2]) of the moves given their outcomes and successors' values; a
+    running move from state ``rows`` back to itself stands still (at rest, zero
+    acceleration), which ``standing_still_reward`` may penalise."""
     running = outcome == RUNNING
     nxt = jnp.maximum(succ, 0)
     step = jnp.where(last, 0.0, params.step_reward)  # the step-cap step earns 0
+    step = step + standing_still_reward(running & (succ == rows), params)
     goal, crash = params.goal_reward, params.crash_reward
     g = jnp.where(running & ~last, grp[nxt], (outcome == GOAL_REACHED).astype(jnp.float32))
     cont = jnp.where(last, 0.0, 1.0)
@@ -243,7 +247,7 @@ def policy_values(succ, outcome, actions, params: EnvParams):
         # iteration k turns the values with k steps left into those with k + 1 left;
         # with one step left (k == 0) a move that does not end the episode hits the cap
         out, nxt = moves_at(k) if timed else fixed
-        g, r, r2 = _move_values(out, nxt, *values, k == 0, params)
+        g, r, r2 = _move_values(out, nxt, rows, *values, k == 0, params)
         return g @ prob, r @ prob, r2 @ prob
 
     zeros = jnp.zeros(succ.shape[0])
@@ -299,8 +303,8 @@ def _optimal_jit(succ, outcome, params, horizon: int):
     zeros = jnp.zeros(n_states)
 
     def q_values(values, k):  # k steps left before this decision, as in policy_values
-        g, r, r2 = _move_values(outcome[rows, acts], succ[rows, acts], *values, k == 0, params)
-        g0, r0, r20 = _move_values(outcome[rows, noop], succ[rows, noop], *values, k == 0, params)
+        g, r, r2 = _move_values(outcome[rows, acts], succ[rows, acts], rows, *values, k == 0, params)
+        g0, r0, r20 = _move_values(outcome[rows, noop], succ[rows, noop], rows, *values, k == 0, params)
         p = params.noise_prob
         return (1 - p) * g + p * g0, (1 - p) * r + p * r0, (1 - p) * r2 + p * r20
 

@@ -13,7 +13,17 @@ import numpy as np
 from flax import struct
 
 from dsmc.bounds import hoeffding_half_width, sample_size
-from racetrack_jax import CRASHED, GOAL_REACHED, NOOP_ACTION, RUNNING, STEP_CAP, EnvParams, Racetrack, prng
+from racetrack_jax import (
+    CRASHED,
+    GOAL_REACHED,
+    NOOP_ACTION,
+    RUNNING,
+    STEP_CAP,
+    EnvParams,
+    Racetrack,
+    prng,
+    standing_still_reward,
+)
 from racetrack_jax.policy import act, as_policy, is_timed
 
 METRICS = ("grp", "return")
@@ -37,10 +47,15 @@ class EvalResult:
 
 
 def metric_range(metric: str, params: EnvParams) -> float:
-    """Width of the values the metric averages: 1 for GRP, goal - crash reward for returns."""
+    """Width of the values the metric averages: 1 for GRP; for returns, goal - crash reward
+    widened by what max_steps steps of step reward and standing-still penalty can add."""
     if metric not in METRICS:
         raise ValueError(f"metric must be one of {METRICS}, got {metric!r}")
-    return 1.0 if metric == "grp" else float(params.goal_reward - params.crash_reward)
+    if metric == "grp":
+        return 1.0
+    penalty = float(standing_still_reward(True, params))
+    steps = int(params.max_steps) * (abs(float(params.step_reward)) + abs(penalty))
+    return float(params.goal_reward - params.crash_reward) + steps
 
 
 def start_states(env: Racetrack) -> tuple[np.ndarray, np.ndarray]:
@@ -76,7 +91,7 @@ def rollout_sums(env, params, policy, pos, vel, key, runs: int, chunk: int = DEF
     A standstill ends at once: at rest, a stationary policy that chooses the no-op stays in
     its state whatever the noise does (the noise replaces an action by the no-op), so the
     episode can only reach the step cap, earning nothing on the way when the step reward
-    is 0. Such an episode is recorded as capped after ``max_steps`` steps, as stepping it
+    is 0 and standing still is not penalised. Such an episode is recorded as capped after ``max_steps`` steps, as stepping it
     out would record it, without the steps (early in training most greedy policies stand
     still at the start, and every run from there took ``max_steps`` steps).
     Returns dict of float32[N]: goal, crash, cap, ret, ret_sq, length.
@@ -85,6 +100,7 @@ def rollout_sums(env, params, policy, pos, vel, key, runs: int, chunk: int = DEF
     total = n_states * runs
     slots = min(chunk, total)
     stationary = not is_timed(policy)  # a timed policy may leave a state it stood in
+    costless = (params.step_reward == 0) & (not params.penalize_standing_still)  # standing earns nothing
     chex.assert_shape([pos, vel], (n_states, 2))
 
     def fresh(episode):
@@ -100,7 +116,7 @@ def rollout_sums(env, params, policy, pos, vel, key, runs: int, chunk: int = DEF
         state, episode = carry["state"], carry["episode"]
         action = act(policy, env.get_obs(state), state.t)
         noisy = env.sample_noise(prng.fold_in(key, carry["t"]), params, (slots,))
-        stands = stationary & (params.step_reward == 0) & (action == NOOP_ACTION) & (state.vel == 0).all(-1)
+        stands = stationary & costless & (action == NOOP_ACTION) & (state.vel == 0).all(-1)
         _, state, reward, _, _ = env.step_with_noise(state, action, noisy, params)
         stands = stands & (state.outcome == RUNNING)
         state = state.replace(

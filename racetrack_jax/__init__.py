@@ -18,6 +18,8 @@ from racetrack_jax.env import (
     dense_state_index,
     is_terminal,
     outcome_reward,
+    standing_still_reward,
+    transition_reward,
 )
 from racetrack_jax.policy import FunctionPolicy, GreedyPolicy, TablePolicy, TimedTablePolicy
 from racetrack_jax.track import Track, TrackError, load_track, shipped_maps
@@ -44,6 +46,8 @@ __all__ = [
     "dense_state_index",
     "is_terminal",
     "outcome_reward",
+    "standing_still_reward",
+    "transition_reward",
     "Track",
     "TrackError",
     "load_track",

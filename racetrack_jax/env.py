@@ -50,6 +50,27 @@ def outcome_reward(outcome: jax.Array, params: EnvParams) -> jax.Array:
     ).astype(jnp.float32)
 
 
+def standing_still_reward(stands: jax.Array, params: EnvParams) -> jax.Array:
+    """float32 reward added to a step in which the car stood still (``stands``: at rest
+    before and after, the acceleration after noise zero, the episode not ended by goal or
+    crash): racetrackgym's ``--penalize_standing_still`` (``-pss``), crash_reward / 10 (-2),
+    where ``params.penalize_standing_still``; else 0. At rest, the noise alone triggers it.
+    racetrackgym knows no step cap, so a standing step that hits the cap is penalised too."""
+    share = 0.1 if params.penalize_standing_still else 0.0
+    return jnp.where(stands, share * params.crash_reward, 0.0).astype(jnp.float32)
+
+
+def transition_reward(
+    outcome: jax.Array, vel: jax.Array, next_vel: jax.Array, params: EnvParams
+) -> jax.Array:
+    """float32 reward of a step from velocity ``vel`` to ``next_vel`` (int[..., 2]) that
+    ended in ``outcome``: ``outcome_reward`` plus ``standing_still_reward``. Every learner,
+    strategy and rollout takes its rewards from here."""
+    stands = jnp.all(vel == 0, -1) & jnp.all(next_vel == 0, -1)
+    stands &= (outcome == RUNNING) | (outcome == STEP_CAP)
+    return outcome_reward(outcome, params) + standing_still_reward(stands, params)
+
+
 def is_terminal(outcome: jax.Array, cap_terminal: bool = False) -> jax.Array:
     """Whether the step reached a terminal state of the MDP (no bootstrap from the next
     state): goal and crash, and a move beyond the speed bound (no next state to value).
@@ -67,7 +88,11 @@ class EnvParams:
     decides) or ``"any-wall"`` (the thesis's written rule: any wall or off-map cell on the
     move is a crash, even after a goal cell). ``discount``: gamma of the task's returns
     (section 2.4: 0.99), the one discount of the training records and of DSMC's returns;
-    static, like ``collision``.
+    static, like ``collision``. ``penalize_standing_still``: racetrackgym's ``-pss`` reward
+    option (``standing_still_reward``; off by default, as in racetrackgym and the thesis's
+    text); static. racetrackgym's other option, ``-prs`` (penalise revisiting a cell), is not
+    offered: its reward depends on the episode's whole path, which is not in the state, so
+    neither replay nor the exact analysis could rebuild it.
     """
 
     noise_prob: float = 0.0
@@ -78,10 +103,13 @@ class EnvParams:
     step_reward: float = 0.0
     collision: str = struct.field(pytree_node=False, default="first-hit")
     discount: float = struct.field(pytree_node=False, default=0.99)
+    penalize_standing_still: bool = struct.field(pytree_node=False, default=False)
 
     def __post_init__(self):
         if self.collision not in COLLISION_RULES:
             raise ValueError(f"collision must be one of {COLLISION_RULES}, got {self.collision!r}")
+        if not isinstance(self.penalize_standing_still, bool):
+            raise ValueError(f"penalize_standing_still must be a bool, got {self.penalize_standing_still!r}")
         if not 0 < self.discount <= 1:
             raise ValueError(f"discount must lie in (0, 1], got {self.discount}")
         # concrete values are checked here; traced ones (vmapped over runs) are the caller's
@@ -345,7 +373,7 @@ class Racetrack:
         outcome = self.move_outcome(state.pos, vel, params)
         t = state.t + 1
         outcome = jnp.where((outcome == RUNNING) & (t >= params.max_steps), STEP_CAP, outcome)
-        reward = outcome_reward(outcome, params)
+        reward = transition_reward(outcome, state.vel, vel, params)
         live = ~state.done
         new_state = EnvState(
             pos=jnp.where(live[..., None], pos, state.pos),

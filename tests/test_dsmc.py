@@ -71,14 +71,16 @@ def _brute_force(env, params, policy, pos, vel, horizon):
     return (p * goal).sum(), mean, (p * (ret - mean) ** 2).sum()
 
 
-def test_exact_equals_brute_force_on_a_tiny_track():
+@pytest.mark.parametrize("penalize", [False, True])
+def test_exact_equals_brute_force_on_a_tiny_track(penalize):
     env = Racetrack(_hand_track())
-    params = EnvParams(noise_prob=0.3, max_steps=4, step_reward=-1.0)
+    params = EnvParams(noise_prob=0.3, max_steps=4, step_reward=-1.0, penalize_standing_still=penalize)
     values = dsmc.exact(env, params, _fixed_policy)
     space = state_space(env)
     assert space.size > 20
     rng = np.random.default_rng(0)
-    for s in rng.choice(space.size, 12, replace=False):
+    at_rest = np.flatnonzero((space.vel == 0).all(-1))[:4]  # where standing still can be penalised
+    for s in [*at_rest, *rng.choice(space.size, 12, replace=False)]:
         pos, vel = space.pos[s], space.vel[s]
         want = _brute_force(env, params, _fixed_policy, pos, vel, params.max_steps)
         got = (values.grp_at(pos, vel), values.return_at(pos, vel), values.var_at(pos, vel))
@@ -222,6 +224,10 @@ def test_return_metric_sample_size_and_given_states():
     pos, vel = dsmc.given_states(env, [[6, 5], [8, 10]], [[0, 0], [-1, 1]])
     result = dsmc.evaluate(env, params, _fixed_policy, pos, vel, jax.random.key(0), eps=4, metric="return")
     assert result.runs == 1660 and abs(result.half_width - 4) < 0.01
+    # the standing-still penalty widens the returns' range by max_steps x 2
+    penalised = params.replace(penalize_standing_still=True)
+    wider = dsmc.evaluate(env, penalised, _fixed_policy, pos, vel, jax.random.key(0), eps=4, metric="return")
+    assert abs(wider.half_width - 4) < 0.01 and wider.runs == dsmc.sample_size(4, 0.05, 120.0 + 200.0)
     with pytest.raises(ValueError, match="metric must be one of"):
         dsmc.evaluate(env, params, _fixed_policy, pos, vel, jax.random.key(0), metric="grd")
     with pytest.raises(ValueError, match="exceeds the speed bound"):

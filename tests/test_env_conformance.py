@@ -136,3 +136,50 @@ def test_golden_replays(shared_dir, map_name):
             )
         assert {1: "goal", 2: "crash"}[int(info["outcome"])] == run["outcome"]
     assert len(runs) > 100 and mismatches == 0
+
+
+def _reference_with_noise(reference, name, flags, pos, vel, actions):
+    """racetrackgym's rewards, states and its own noise events over [E, T] actions."""
+    env = rtg_env.Environment(RacetrackParser().parse_args([name, *flags]))
+    rewards, noisy, steps = [], [], []
+    for e in range(len(pos)):
+        env.reset_to_state(pos[e], vel[e])
+        r_e, n_e = np.zeros(actions.shape[1]), np.zeros(actions.shape[1], bool)
+        for t in range(actions.shape[1]):
+            reward, _, done = env.step(int(actions[e, t]))
+            r_e[t], n_e[t] = reward, env.last_noisy
+            if done:
+                break
+        rewards.append(r_e), noisy.append(n_e), steps.append(t + 1)
+    return np.stack(rewards), np.stack(noisy), np.array(steps)
+
+
+@pytest.mark.parametrize("penalize", [False, True])
+def test_standing_still_penalty_matches_racetrackgym(reference, penalize):
+    """racetrackgym's -pss: crash reward / 10 where the car stands still, the noise included,
+    replayed with racetrackgym's own noise events (maze, noise 0.5)."""
+    reference("maze")  # installs the lazy distances
+    track = load_track("maze")
+    env = Racetrack(track)
+    params = EnvParams(noise_prob=0.5, max_steps=10_000, penalize_standing_still=penalize)
+    rng = np.random.default_rng(7)
+    pos = track.start_cells[rng.integers(0, len(track.start_cells), EPISODES)]
+    vel = np.zeros_like(pos)
+    actions = np.where(rng.random((EPISODES, HORIZON)) < 0.6, 4, rng.integers(0, 9, (EPISODES, HORIZON)))
+    flags = ["-n", "-np", "0.5"] + (["-pss"] if penalize else [])
+    want, noise, steps = _reference_with_noise(reference, "maze", flags, pos, vel, actions)
+
+    def one(p, v, acts, noisy):
+        _, state = env.reset_to(p, v)
+
+        def body(state, an):
+            _, state, reward, _, _ = env.step_with_noise(state, an[0], an[1], params)
+            return state, reward
+
+        return jax.lax.scan(body, state, (acts, noisy))[1]
+
+    got = np.asarray(jax.jit(jax.vmap(one))(pos, vel, jnp.asarray(actions), jnp.asarray(noise)))
+    live = np.arange(HORIZON)[None] < steps[:, None]
+    np.testing.assert_array_equal(got[live], want[live].astype(np.float32))
+    penalised = (want[live] == -2.0).sum()
+    assert (penalised > 10) if penalize else penalised == 0

@@ -114,8 +114,12 @@ def test_a_seed_does_not_depend_on_the_seeds_beside_it(method):
     run = _run(episodes=200, seeds=3, **stage)
     _, together = _execute(run)
     _, alone = _execute(run, seeds=[2])
+    # a batch of its own: seed 2 as the only seed of a run whose seeds start at 2
+    offset = Run(dataclasses.replace(run.config, seeds=1, first_seed=2))
+    _, batch = _execute(offset)
     for name in ("discounted_return", "length", "outcome", "region"):
         np.testing.assert_array_equal(together[0].records[name][:, 2], alone[0].records[name][:, 0])
+        np.testing.assert_array_equal(together[0].records[name][:, 2], batch[0].records[name][:, 0])
     lengths = sum(int(r.records["length"].sum()) for r in together)
     assert sum(r.useful_steps for r in together) == lengths  # every step taken is counted once
     computed = sum(r.computed_steps for r in together)

@@ -36,18 +36,22 @@ class RunConfig:
     max_steps: int = 100
     episodes: int = 100_000
     seeds: int = 5
+    first_seed: int = 0  # the run's seeds are first_seed .. first_seed + seeds - 1 (their keys)
     learner: str = "dqn"
     stage: StageConfig = StageConfig()
     dqn: DQNConfig = DQNConfig()
     ppo: PPOConfig = PPOConfig()
     snapshot_every: int = 1_000
     collision: str = "first-hit"  # racetrackgym's rule, or "any-wall" (the thesis's written one)
+    penalize_standing_still: bool = False  # racetrackgym's -pss reward option (EnvParams)
     on_divergence: str = "stop"  # a seed's non-finite parameters stop the run, or "mark" it
     shard_seeds: bool = False  # lay the seed axis over the local devices
 
     def __post_init__(self):
         if self.episodes < 1 or self.seeds < 1 or self.max_steps < 1 or self.snapshot_every < 1:
             raise ValueError("episodes, seeds, max_steps and snapshot_every must be positive")
+        if isinstance(self.first_seed, bool) or not isinstance(self.first_seed, int) or self.first_seed < 0:
+            raise ValueError(f"first_seed must be a whole number >= 0, got {self.first_seed!r}")
         if not 0 <= self.noise <= 1:
             raise ValueError(f"noise must lie in [0, 1], got {self.noise}")
         for name, allowed in (
@@ -58,6 +62,13 @@ class RunConfig:
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
         stage = self.stage
+        if not isinstance(self.penalize_standing_still, bool):
+            raise ValueError(f"penalize_standing_still must be a bool, got {self.penalize_standing_still!r}")
+        if self.penalize_standing_still and stage.staged and stage.prop != "grp":
+            raise ValueError(
+                "penalize_standing_still changes the returns, which R stages rescale from [crash, goal] "
+                "reward: use it with prop = 'grp' or without stages"
+            )
         if stage.needs_region_priorities and self.learner == "ppo":
             raise ValueError(f"{stage.method} needs a replay buffer: use it with dqn or dqnpr, not ppo")
         wanted = replay_mode(self.learner, stage)
@@ -91,6 +102,7 @@ class RunConfig:
             random_start=self.random_start,
             collision=self.collision,
             discount=gamma,
+            penalize_standing_still=self.penalize_standing_still,
         )
 
     def stage_counts(self) -> tuple[int, int]:

@@ -168,11 +168,14 @@ class Run:
 
     # --- state ---------------------------------------------------------------------------
     def init(self, key: jax.Array, seeds=None) -> RunState:
-        """A fresh run of ``seeds`` (default: 0 .. seeds-1; seed i uses fold_in(key, i))."""
+        """A fresh run of ``seeds`` (default: 0 .. seeds-1; seed i uses fold_in(key,
+        first_seed + i), so that a run with ``first_seed = 3`` trains what seeds 3.. of a
+        larger run would: seed batches of one experiment run apart and add up)."""
         seeds = list(range(self.config.seeds)) if seeds is None else list(seeds)
         starts = self.hooks.initial_starts() if self.staged else uniform_starts(self.original_pos)
         esr_init = self.hooks.init if self.staged else None
-        state = loop.init_state(self.spec, key, seeds, starts, esr_init)
+        keyed = [self.config.first_seed + s for s in seeds]
+        state = loop.init_state(self.spec, key, keyed, starts, esr_init)
         if self.staged and self.config.stage.W == 0:  # the stage point at e = 0, before training
             state = jax.vmap(self._stage_point_before_training)(state)
         if self.config.shard_seeds:

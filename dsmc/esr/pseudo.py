@@ -23,7 +23,7 @@ import numpy as np
 from flax import struct
 
 from agents.rnd import RND, RNDState
-from racetrack_jax import CRASHED, is_terminal, outcome_reward
+from racetrack_jax import CRASHED, is_terminal, transition_reward
 
 NEG = -jnp.inf
 
@@ -214,7 +214,7 @@ class ValueStrategy(Strategy):
     def observe(self, c, step, state, fresh):
         env, params, learner, item = self.ctx.env, self.ctx.env_params, self.ctx.learner, step.item
         next_obs = env.observation(item.next_pos, item.next_vel)
-        reward = outcome_reward(item.outcome, params)
+        reward = transition_reward(item.outcome, item.vel, item.next_vel, params)
         terminal = is_terminal(item.outcome, learner.config.cap_terminal)
         next_value = jnp.where(terminal, reward, learner.value(step.learner_state, next_obs))
         quality = step.info["value"] - next_value

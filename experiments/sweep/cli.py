@@ -37,6 +37,12 @@ def parse_args(argv):
     )
     parser.add_argument("--seeds", type=int, help="seeds per agent type and map (default: the preset's)")
     parser.add_argument("--episodes", type=int, help="training episodes per run (default: the preset's)")
+    parser.add_argument(
+        "--first-seed",
+        type=int,
+        help="the runs train seeds FIRST_SEED .. FIRST_SEED + seeds - 1 (default: the preset's, 0), "
+        "so that batches of seeds run apart, each into its own --out",
+    )
     parser.add_argument("--out", type=Path, default=Path("runs"), help="results folder (default runs/)")
     parser.add_argument(
         "--dry-run", action="store_true", help="print the grid and a measured cost estimate, run nothing"
@@ -77,6 +83,8 @@ def parse_args(argv):
     args = parser.parse_args(argv)
     if args.seeds is not None and args.seeds < 1:
         parser.error("--seeds must be at least 1")
+    if args.first_seed is not None and args.first_seed < 0:
+        parser.error("--first-seed must be at least 0")
     if args.episodes is not None and args.episodes < 1:
         parser.error("--episodes must be at least 1")
     if args.jobs is not None and args.jobs < 1:
@@ -107,10 +115,10 @@ def main(argv=None) -> int:
         jobs = build_jobs(preset, maps, args.seeds, args.episodes)
         if not jobs:
             raise SweepError(f"no agent of preset {args.preset} runs on the maps {args.maps}")
-        if args.shard_seeds:
-            jobs = [
-                dataclasses.replace(j, config=dataclasses.replace(j.config, shard_seeds=True)) for j in jobs
-            ]
+        placed = {"shard_seeds": True} if args.shard_seeds else {}
+        placed |= {"first_seed": args.first_seed} if args.first_seed is not None else {}
+        if placed:
+            jobs = [dataclasses.replace(j, config=dataclasses.replace(j.config, **placed)) for j in jobs]
         grid = {"preset": args.preset, "jobs": {j.slug: job_record(j) for j in jobs}}
         memory = [replay_memory(j.config) + records_memory(j.config) for j in jobs]
         space = [space_memory(j, args.final_eval) for j in jobs]

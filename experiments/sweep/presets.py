@@ -18,7 +18,17 @@ from experiments.sweep.errors import SweepError
 from experiments.sweep.folder import run_slug
 from racetrack_jax import TrackError, load_track
 
-RUN_KEYS = {"episodes", "seeds", "snapshot_every", "random_start", "max_steps", "collision", "on_divergence"}
+RUN_KEYS = {
+    "episodes",
+    "seeds",
+    "first_seed",
+    "snapshot_every",
+    "random_start",
+    "max_steps",
+    "collision",
+    "penalize_standing_still",
+    "on_divergence",
+}
 STAGE_KEYS = {f.name for f in dataclasses.fields(StageConfig)}
 DQN_KEYS = {f.name for f in dataclasses.fields(DQNConfig)} - {"replay"}
 PPO_KEYS = {f.name for f in dataclasses.fields(PPOConfig)}
