@@ -1,0 +1,32 @@
+"""Each run's best snapshot start cell by start cell, from a finished run's kept files."""
+
+import json
+
+import pytest
+
+from experiments import start_cells
+
+
+def test_the_start_cells_of_the_best_snapshot_average_to_its_initial_grp(tmp_path, capsys, finished_tiny_run):
+    out = tmp_path / "cells.json"
+    assert start_cells.main([str(finished_tiny_run.folder.parent), "--json", str(out)]) == 0
+    (row,) = json.loads(out.read_text())
+    assert row["run"] == finished_tiny_run.job.slug and len(row["grp"]) == len(row["start_cells"]) > 1
+    assert row["mean"] == pytest.approx(finished_tiny_run.summary["row"]["initial_grp"], abs=1e-6)
+    assert row["max"] == max(row["grp"]) and all(
+        g <= o + 1e-6 for g, o in zip(row["grp"], row["optimal"], strict=True)
+    )
+    assert row["agent"] in capsys.readouterr().out
+    assert start_cells.main([str(tmp_path), "--map", "no-such-map"]) == 0  # nothing of that map
+
+
+@pytest.mark.parametrize("args", [["missing-folder"], [".", "--json", "."]])
+def test_bad_arguments_get_one_error_line(args, capsys):
+    assert start_cells.main(args) == 2
+    assert capsys.readouterr().err.startswith("error:")
+
+
+def test_no_abbreviated_flag(capsys):
+    with pytest.raises(SystemExit) as stop:
+        start_cells.main([".", "--jso", "x.json"])
+    assert stop.value.code == 2 and "error:" in capsys.readouterr().err
