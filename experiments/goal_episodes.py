@@ -1,0 +1,104 @@
+"""When and how often each seed of a run reached the goal, from its call files.
+
+    python -m experiments.goal_episodes RUN_FOLDER [RUN_FOLDER ...] [--json-dir DIR]
+
+The per-episode records of a finished run (its ``call-*.npz``, not kept in ``results/``)
+say how every training episode ended and where it started. Per seed: the goal episodes,
+those from the original start states (the start line; ``region`` < the number of original
+states), the first goal episode and the first from the start line (1-based episode
+numbers, None where there was none). ``--json-dir`` writes one ``<run>.json`` each, the
+small record that ``results/`` keeps of it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from experiments.sweep.errors import SweepError
+from experiments.sweep.folder import RunFolder, atomic_write_json
+from experiments.sweep.presets import job_from_record
+from racetrack_jax import GOAL_REACHED, load_track
+
+
+def episode_table(folder: RunFolder, name: str) -> np.ndarray:
+    """One per-episode record of every seed, [S, episodes], in episode order."""
+    parts = []
+    for i in range(folder.n_calls):
+        block = np.asarray(folder.read_call(i).records[name])  # [blocks, S, L]
+        parts.append(block.transpose(1, 0, 2).reshape(block.shape[1], -1))
+    if not parts:
+        raise SweepError(f"{folder.path} has no call files: its per-episode records are gone")
+    return np.concatenate(parts, 1)
+
+
+def _first(mask: np.ndarray) -> int | None:
+    hits = np.flatnonzero(mask)
+    return int(hits[0]) + 1 if hits.size else None
+
+
+def goal_episodes(folder: RunFolder) -> dict:
+    """The run's goal episodes per seed (``goal``, ``goal_from_start``, ``first_goal``,
+    ``first_goal_from_start``), with the run's agent, map, noise, seeds and episodes."""
+    stored = folder.stored_config()
+    if stored is None:
+        raise SweepError(f"{folder.path} has no config.json: not a run folder")
+    job = job_from_record(stored)
+    cfg = job.config
+    outcome, region = episode_table(folder, "outcome"), episode_table(folder, "region")
+    if outcome.shape[1] != cfg.episodes:
+        raise SweepError(
+            f"{folder.path} holds {outcome.shape[1]} of its {cfg.episodes} episodes: run it to the end first"
+        )
+    track = load_track(cfg.map)
+    n_orig = len(cfg.original_cells(track))
+    goal = outcome == GOAL_REACHED
+    from_start = goal & (region < n_orig)
+    seeds = range(cfg.first_seed, cfg.first_seed + cfg.seeds)
+    return {
+        "run": folder.slug,
+        "agent": job.agent,
+        "map": cfg.map,
+        "noise": cfg.noise,
+        "episodes": cfg.episodes,
+        "seeds": list(seeds),
+        "goal": [int(g.sum()) for g in goal],
+        "goal_from_start": [int(g.sum()) for g in from_start],
+        "first_goal": [_first(g) for g in goal],
+        "first_goal_from_start": [_first(g) for g in from_start],
+    }
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m experiments.goal_episodes", allow_abbrev=False)
+    parser.add_argument("runs", type=Path, nargs="+", help="run folders with their call files")
+    parser.add_argument("--json-dir", type=Path, help="write <run>.json into this folder")
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        if args.json_dir is not None and args.json_dir.exists() and not args.json_dir.is_dir():
+            raise SweepError(f"--json-dir {args.json_dir} is a file: name a folder")
+        records = []
+        for path in args.runs:
+            if not path.is_dir():
+                raise SweepError(f"{path} is not a folder")
+            records.append(goal_episodes(RunFolder(path.parent, path.name)))
+    except SweepError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    for r in records:
+        print(
+            f"{r['agent']:<30} {r['map']:<14} seeds {r['seeds']}: goal episodes {r['goal']} "
+            f"(from the start line {r['goal_from_start']}), first {r['first_goal']} "
+            f"(from the start line {r['first_goal_from_start']})"
+        )
+        if args.json_dir is not None:
+            args.json_dir.mkdir(parents=True, exist_ok=True)
+            atomic_write_json(args.json_dir / f"{r['run']}.json", r)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
