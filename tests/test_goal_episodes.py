@@ -17,11 +17,13 @@ def _with_outcomes(folder: RunFolder, outcome: np.ndarray, region: np.ndarray) -
     for i in range(folder.n_calls):
         call = folder.read_call(i)
         blocks, seeds, block = np.asarray(call.records["outcome"]).shape
-        n = blocks * block
-        shaped = lambda x: x[:, done : done + n].reshape(seeds, blocks, block).transpose(1, 0, 2)
-        records = dict(call.records, outcome=shaped(outcome), region=shaped(region))
+        part = slice(done, done + blocks * block)
+        outcome_i, region_i = (
+            x[:, part].reshape(seeds, blocks, block).transpose(1, 0, 2) for x in (outcome, region)
+        )
+        records = dict(call.records, outcome=outcome_i, region=region_i)
         folder.write_call(i, dataclasses.replace(call, records=records))
-        done += n
+        done += blocks * block
 
 
 def test_goal_episodes_count_the_records_and_refuse_an_unfinished_run(tmp_path, capsys, finished_tiny_run):
