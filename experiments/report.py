@@ -23,6 +23,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from experiments.sweep.folder import RunFolder, atomic_write_bytes, read_table, run_slug  # noqa: E402
+from experiments.verdicts import seed_lines  # noqa: E402
 from racetrack_jax import load_track  # noqa: E402
 from racetrack_jax.render import draw_heatmap  # noqa: E402
 
@@ -343,6 +344,7 @@ def build_report(out: Path) -> Path:
         f"![initial variance]({_bars(out, rows, maps, 'initial_var', 'initial return variance', folder, 'initial_var')})",
         "",
     ]
+    lines += seed_lines(out, rows)
     lines += selection_bias_lines(out, rows)
     lines += ["## Learning curves", ""]
     for map_name in maps:
