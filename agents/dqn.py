@@ -37,7 +37,14 @@ class DQNConfig:
     episode ends" (section 2.4) and Algorithm 2's target bootstraps only from non-terminal
     states. Off, it bootstraps (the state holds no time, so the cap is no state of the
     MDP), and standing still, a self-loop whose target is gamma max Q of itself, can keep
-    episodes at the cap (docs/esr-hansen.md has the measurements)."""
+    episodes at the cap (docs/esr-hansen.md has the measurements). ``tau``: the soft update
+    is the standard theta' = tau theta + (1 - tau) theta' (Lillicrap et al., the thesis's
+    reference [21]). The thesis writes theta' = (1 - tau) theta_i + tau theta' (section 3.2,
+    Algorithm 2 line 12); with its tau = 0.001 that makes the target network the online one
+    to 0.1%, and contradicts the purpose its own text gives the target: that after a
+    destructive update "the target network is only partially affected" and "will remain
+    sufficiently accurate for multiple iterations". So the formula is read as a transposed
+    tau, and the update the text describes is the one run."""
 
     lr: float = 8e-4
     batch_size: int = 512

@@ -41,8 +41,10 @@ class StageConfig:
     distribution as written only so, and the text's purpose for psi is that "the
     utilization of the pseudo initial state regions [is] proportional to the average
     evaluation value in the original initial state regions" (section 5.2, and section 8):
-    the pseudo states get exactly the share psi. ``joint`` (the project's option, measured
-    better on hansen-bigger: docs/esr-hansen.md) computes p(J) as in EID over all regions
+    the pseudo states get exactly the share psi. ``joint`` (the project's option; on hansen-bigger,
+    3 seeds each, its seeds' bests were 0.799 / 0.827 / 0.828 against psi's 0.098 / 0.840 /
+    0.773: steadier, not better by the every-seed rule, and first at half the optimum at
+    54-66k episodes against 72k, 83k and never: docs/reproduction.md) computes p(J) as in EID over all regions
     together, each pseudo region with beta = 1 and each original with beta = 1 / n (a choice
     the text does not make), then scales by 1 - psi and psi and renormalises; the many
     pseudo regions then take most of the starts whatever psi is.
