@@ -8,7 +8,10 @@ of every seed):
 - each seed's best, the best (the thesis's figure) and the **median seed**;
 - the **last-10 mean**: each seed's mean over its last 10 snapshots, averaged over the seeds;
 - the episode at which each seed's snapshot first reaches **half the optimum** from the
-  start line (None where none did).
+  start line (None where none did);
+- the **frontier**: the goal distance (min / 10th percentile / median) of the pseudo
+  states selected at the last U-stage, the mean over the seeds (the one definition of it
+  on every page).
 
 **The rule** for "A beats B" (``compare``): every seed's best of A lies above every seed's
 best of B. Under the null that the 6 seed bests of a 3-seed pair are exchangeable, that
@@ -39,11 +42,13 @@ BASELINE_OF = {"eidp": "dqn", "eprp": "dqnpr"}
 class SeedStats:
     """One run's seeds: ``bests`` [S] (each seed's best snapshot), ``last_mean`` (the
     last-10 mean), ``first_half`` [S] (episode of each seed's first snapshot at half the
-    optimum or above, None where none)."""
+    optimum or above, None where none), ``frontier`` (min, p10, median at the last U-stage,
+    the mean over the seeds; None without pseudo states)."""
 
     bests: tuple[float, ...]
     last_mean: float
     first_half: tuple[int | None, ...]
+    frontier: tuple[float, float, float] | None = None
 
     @property
     def best(self) -> float:
@@ -62,10 +67,15 @@ def seed_stats(curves: dict, optimal_initial: float) -> SeedStats:
     grp = grp[:, healthy]
     reached = grp >= 0.5 * optimal_initial
     first = tuple(int(episode[np.argmax(col)]) if col.any() else None for col in reached.T)
+    frontier = None
+    if "frontier_pseudo" in curves and len(curves["frontier_pseudo"]):
+        last = np.asarray(curves["frontier_pseudo"], float)[-1][healthy]  # [S, 3]
+        frontier = tuple(float(x) for x in np.nanmean(last, 0))
     return SeedStats(
         bests=tuple(float(b) for b in np.nanmax(grp, 0)),
         last_mean=float(np.nanmean(grp[-LAST:], 0).mean()),
         first_half=first,
+        frontier=frontier,
     )
 
 
@@ -141,6 +151,10 @@ def thesis_readings(out: Path, row: dict) -> bool:
     return all(stage.get(k, v) == v for k, v in defaults.items() if k not in OWN_STAGE_KEYS)
 
 
+def _frontier(f: tuple[float, float, float] | None) -> str:
+    return "-" if f is None else " / ".join(f"{x:.0f}" for x in f)
+
+
 def _episodes(first: tuple[int | None, ...]) -> str:
     return " / ".join("-" if e is None else f"{e // 1000}k" for e in first)
 
@@ -155,10 +169,11 @@ def seed_lines(out: Path, rows: list[dict]) -> list[str]:
         "",
         "Exact initial GRP; median seed and the last-10 mean (each seed's last 10 snapshots, "
         "averaged over the seeds) beside the best of every snapshot; the episode at which each "
-        "seed's snapshot first reached half the optimum.",
+        "seed's snapshot first reached half the optimum; the frontier: the goal distance (min / "
+        "10th percentile / median) of the pseudo states of the last U-stage, the mean over the seeds.",
         "",
-        "| agent | map | noise | seeds | best | each seed's best | median seed | last-10 mean | first at 0.5 of optimal |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| agent | map | noise | seeds | best | each seed's best | median seed | last-10 mean | first at 0.5 of optimal | frontier |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         s = stats.get(run_slug(r["agent"], r["map"], float(r["noise"])))
@@ -167,7 +182,7 @@ def seed_lines(out: Path, rows: list[dict]) -> list[str]:
         each = " / ".join(f"{b:.3f}" for b in s.bests)
         lines.append(
             f"| {r['agent']} | {r['map']} | {r['noise']} | {len(s.bests)} | {s.best:.3f} | {each} | "
-            f"{s.median:.3f} | {s.last_mean:.3f} | {_episodes(s.first_half)} |"
+            f"{s.median:.3f} | {s.last_mean:.3f} | {_episodes(s.first_half)} | {_frontier(s.frontier)} |"
         )
     counted = tallies([dict(r, thesis_readings=thesis_readings(out, r)) for r in rows], stats)
     if counted:

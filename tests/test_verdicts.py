@@ -14,7 +14,12 @@ def test_seed_stats_from_the_curves():
     stats = verdicts.seed_stats({"snapshot_initial_grp": grp, "snapshot_episode": episode}, 0.8)
     assert stats.bests == (0.8, 0.9) and stats.best == 0.9 and abs(stats.median - 0.85) < 1e-12
     assert stats.last_mean == np.mean([grp[-10:, 0].mean(), 0.0])
-    assert stats.first_half == (int(episode[np.argmax(grp[:, 0] >= 0.4)]), 6000)
+    assert stats.first_half == (int(episode[np.argmax(grp[:, 0] >= 0.4)]), 6000) and stats.frontier is None
+    frontier = np.array([[[9, 20, 50], [5, 10, 30], [0, 0, 0]], [[1, 4, 20], [3, 6, 40], [0, 0, 0]]])
+    staged = verdicts.seed_stats(
+        {"snapshot_initial_grp": grp, "snapshot_episode": episode, "frontier_pseudo": frontier}, 0.8
+    )
+    assert staged.frontier == (2.0, 5.0, 30.0)  # the last stage, the healthy seeds' mean
     none = verdicts.seed_stats(
         {"snapshot_initial_grp": np.zeros((3, 1)), "snapshot_episode": episode[:3]}, 0.8
     )
