@@ -20,6 +20,16 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 
 
+@pytest.hookimpl(optionalhook=True)  # without xdist (-p no:xdist) there is no such hook
+def pytest_xdist_auto_num_workers(config):
+    """``-n auto``: one worker per core this process may use (its CPU affinity, as ``taskset``
+    sets it); xdist itself asks psutil, which counts the machine's cores."""
+    if os.environ.get("PYTEST_XDIST_AUTO_NUM_WORKERS"):
+        return None  # xdist's own variable decides
+    affinity = getattr(os, "sched_getaffinity", None)
+    return len(affinity(0)) if affinity is not None else None
+
+
 def pytest_sessionfinish(session, exitstatus):
     if _COMPILATION_CACHE is not None:
         shutil.rmtree(_COMPILATION_CACHE, ignore_errors=True)

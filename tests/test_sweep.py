@@ -269,3 +269,12 @@ def test_the_dry_run_prints_the_wall_time_of_runs_at_once(capsys):
     assert f"with --jobs 2: {wall:.1f} hours of wall time" in out and "1.50 times as long" in out
     budget.print_estimate(jobs, costs, [0.0] * len(jobs), [0.0] * len(jobs), n_jobs=1)
     assert "with --jobs" not in capsys.readouterr().out
+
+
+def test_default_jobs_follow_the_cores_this_process_may_use(monkeypatch):
+    from experiments.sweep import executors
+
+    monkeypatch.setattr(executors.os, "sched_getaffinity", lambda pid: {1}, raising=False)
+    assert executors.usable_cores() == 1 and executors.default_jobs(4) == 1
+    monkeypatch.setattr(executors.os, "sched_getaffinity", lambda pid: {0, 1, 2}, raising=False)
+    assert executors.default_jobs(2) == 2 and executors.default_jobs(5) == 3

@@ -58,7 +58,8 @@ def parse_args(argv):
         "--executor",
         choices=("local", "ray"),
         default="local",
-        help="local: runs one after another in this process; ray: one Ray task per run (pip install .[ray])",
+        help="local: on this machine, --jobs runs at once (each in its own process when more than one); "
+        "ray: one Ray task per run (pip install .[ray])",
     )
     parser.add_argument(
         "--address", help="Ray cluster address (default: connect to a running cluster, 'auto')"
@@ -67,7 +68,8 @@ def parse_args(argv):
         "--jobs",
         type=int,
         default=None,
-        help="local: runs at once, each in its own process (default: one per CPU core, 1 on an accelerator)",
+        help="local: runs at once, each in its own process (default: one per core this process may use, "
+        "1 on an accelerator)",
     )
     parser.add_argument(
         "--restart-run",

@@ -81,13 +81,20 @@ def _quiet_child(parent: int) -> None:
     _die_with_parent(parent)
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity, as ``taskset`` sets it), not
+    the machine's."""
+    affinity = getattr(os, "sched_getaffinity", None)
+    return len(affinity(0)) if affinity is not None else (os.cpu_count() or 1)
+
+
 def default_jobs(n_runs: int) -> int:
-    """Runs at once by default: one per CPU core on a CPU backend (a run keeps about one
-    core busy; docs/measurements.md has the throughput of 2 on 2 cores), at most the number of
-    runs; 1 on an accelerator, whose memory one process takes."""
+    """Runs at once by default: one per usable CPU core on a CPU backend (a run keeps about
+    one core busy; docs/measurements.md has the throughput of 2 on 2 cores), at most the
+    number of runs; 1 on an accelerator, whose memory one process takes."""
     if jax.default_backend() != "cpu":
         return 1
-    return max(1, min(os.cpu_count() or 1, n_runs))
+    return max(1, min(usable_cores(), n_runs))
 
 
 class LocalExecutor:
