@@ -14,8 +14,9 @@ from agents import replay as rb
 from agents import sampling
 from agents.diagnostics import LearnerMetrics, diagnostics
 from agents.loop import Transition
-from agents.networks import MLP, check_hidden, input_scale
+from agents.networks import MAX_WIDTH, MLP, input_scale
 from racetrack_jax import N_ACTIONS, OBS_SIZE, EnvParams, Racetrack, is_terminal, transition_reward
+from racetrack_jax.fields import Choice, Flag, Number, Sizes, check_fields
 from racetrack_jax.policy import GreedyPolicy
 
 REPLAY_MODES = ("uniform", "td", "region")
@@ -65,24 +66,34 @@ class DQNConfig:
     scale_inputs: bool = False  # the thesis's raw features (docs/measurements.md: scaling)
 
     def __post_init__(self):
-        if self.replay is not None and self.replay not in REPLAY_MODES:
-            raise ValueError(f"replay must be one of {REPLAY_MODES}, got {self.replay!r}")
-        for name in ("lr", "batch_size", "update_every"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        if self.capacity is not None and not self.batch_size <= self.capacity <= MAX_CAPACITY:
+        check_fields(self, DQN_FIELDS)
+        if self.capacity is not None and self.capacity < self.batch_size:
             raise ValueError(
-                f"capacity must lie in [batch_size, {MAX_CAPACITY:.0e}] (or be unset), got {self.capacity}"
+                f"DQNConfig.capacity must be at least batch_size ({self.batch_size}), got {self.capacity}"
             )
-        if not 0 < self.tau <= 1 or not 0 < self.gamma <= 1:
-            raise ValueError("tau and gamma must lie in (0, 1]")
-        if not 0 <= self.eps_end <= self.eps_start <= 1:
-            raise ValueError("need 0 <= eps_end <= eps_start <= 1")
-        if not 0 < self.eps_decay <= 1:
-            raise ValueError(
-                f"eps_decay must lie in (0, 1] (epsilon shrinks per episode), got {self.eps_decay}"
-            )
-        check_hidden(self.hidden)
+        if not self.eps_end <= self.eps_start:
+            raise ValueError(f"DQNConfig: need eps_end <= eps_start, got {self.eps_end} and {self.eps_start}")
+
+
+DQN_FIELDS = {
+    "lr": Number(0.0, 1.0, open_low=True),
+    "batch_size": Number(1, 1 << 16, whole=True),
+    "update_every": Number(1, 10_000, whole=True),
+    "tau": Number(1e-6, 1.0),  # smaller vanishes in float32: the target would never move
+    "gamma": Number(0.0, 1.0, open_low=True),
+    "eps_start": Number(0.0, 1.0),
+    "eps_decay": Number(0.0, 1.0, open_low=True),
+    "eps_end": Number(0.0, 1.0),
+    "hidden": Sizes(1, MAX_WIDTH),
+    "replay": Choice(REPLAY_MODES, optional=True),
+    "capacity": Number(1, MAX_CAPACITY, whole=True, optional=True),
+    "per_refresh": Flag(),
+    "cap_terminal": Flag(),
+    "per_alpha": Number(0.0, 10.0),
+    "per_eps": Number(0.0, 1.0, open_low=True),
+    "beta_start": Number(0.0, 1.0),
+    "scale_inputs": Flag(),
+}
 
 
 @struct.dataclass

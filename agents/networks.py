@@ -11,6 +11,8 @@ import numpy as np
 
 from racetrack_jax import Racetrack
 
+MAX_WIDTH = 4096  # units per hidden layer: wider is no network of this task, and its memory is unchecked
+
 
 class MLP(nn.Module):
     """``x * scale`` through Dense-ReLU layers of ``hidden`` widths and a linear head."""
@@ -44,10 +46,3 @@ def input_scale(env: Racetrack) -> tuple[float, ...]:
             + [1 / height, 1 / width, 1 / (height + width)]
         )
     )
-
-
-def check_hidden(hidden) -> None:
-    """Raise ValueError unless ``hidden`` is a non-empty sequence of positive layer sizes."""
-    sizes = tuple(hidden) if isinstance(hidden, tuple | list) else None
-    if not sizes or not all(isinstance(n, int) and not isinstance(n, bool) and n > 0 for n in sizes):
-        raise ValueError(f"hidden must be a non-empty list of positive layer sizes, got {hidden!r}")

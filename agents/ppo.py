@@ -14,8 +14,9 @@ from flax import struct
 from agents import sampling
 from agents.diagnostics import LearnerMetrics, diagnostics
 from agents.loop import Transition
-from agents.networks import MLP, check_hidden, input_scale
+from agents.networks import MAX_WIDTH, MLP, input_scale
 from racetrack_jax import N_ACTIONS, OBS_SIZE, RUNNING, EnvParams, Racetrack, is_terminal, transition_reward
+from racetrack_jax.fields import Flag, Number, Sizes, check_fields
 from racetrack_jax.policy import GreedyPolicy
 
 
@@ -39,12 +40,22 @@ class PPOConfig:
     cap_terminal: bool = True
 
     def __post_init__(self):
-        for name in ("actor_lr", "critic_lr", "update_every", "epochs", "clip"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        if not 0 <= self.gae_lambda <= 1 or not 0 < self.gamma <= 1 or self.entropy < 0:
-            raise ValueError("need gae_lambda in [0, 1], gamma in (0, 1] and entropy >= 0")
-        check_hidden(self.hidden)
+        check_fields(self, PPO_FIELDS)
+
+
+PPO_FIELDS = {
+    "actor_lr": Number(0.0, 1.0, open_low=True),
+    "critic_lr": Number(0.0, 1.0, open_low=True),
+    "update_every": Number(1, 10_000, whole=True),
+    "epochs": Number(1, 1_000, whole=True),
+    "clip": Number(0.0, 10.0, open_low=True),
+    "gae_lambda": Number(0.0, 1.0),
+    "gamma": Number(0.0, 1.0, open_low=True),
+    "entropy": Number(0.0, 10.0),
+    "hidden": Sizes(1, MAX_WIDTH),
+    "scale_inputs": Flag(),
+    "cap_terminal": Flag(),
+}
 
 
 @struct.dataclass

@@ -17,6 +17,7 @@ import numpy as np
 from flax import struct
 
 from racetrack_jax import prng
+from racetrack_jax.fields import Choice, Flag, Number, check_fields
 from racetrack_jax.track import FREE, GOAL, N_FEATURES, WALL, Track
 
 # Action a accelerates by ((a % 3) - 1, (a // 3) - 1): racetrackgym's ``Map.dict``.
@@ -28,6 +29,8 @@ OBS_SIZE = 4 + N_FEATURES
 RUNNING, GOAL_REACHED, CRASHED, STEP_CAP, BEYOND_BOUND = 0, 1, 2, 3, 4
 OUTCOME_NAMES = ("running", "goal", "crash", "step cap", "beyond bound")
 COLLISION_RULES = ("first-hit", "any-wall")
+MAX_STEPS = 100_000  # the step cap's bound: loops over max_steps (exact analysis, rollouts) stay bounded
+REWARD_BOUND = 1e6  # |reward| bound: returns over MAX_STEPS steps stay far inside float32
 
 
 def dense_state_index(pos, vel, width: int, speed: int):
@@ -106,20 +109,22 @@ class EnvParams:
     penalize_standing_still: bool = struct.field(pytree_node=False, default=False)
 
     def __post_init__(self):
-        if self.collision not in COLLISION_RULES:
-            raise ValueError(f"collision must be one of {COLLISION_RULES}, got {self.collision!r}")
-        if not isinstance(self.penalize_standing_still, bool):
-            raise ValueError(f"penalize_standing_still must be a bool, got {self.penalize_standing_still!r}")
-        if not 0 < self.discount <= 1:
-            raise ValueError(f"discount must lie in (0, 1], got {self.discount}")
-        # concrete values are checked here; traced ones (vmapped over runs) are the caller's
-        for name, low, high in (("noise_prob", 0.0, 1.0), ("max_steps", 1, None)):
-            value = getattr(self, name)
-            if not isinstance(value, int | float | np.number) or isinstance(value, bool):
-                continue  # traced, batched or a placeholder of a tree transformation
-            if not (low <= value and (high is None or value <= high)):
-                bound = f"[{low}, {high}]" if high is not None else f">= {low}"
-                raise ValueError(f"EnvParams.{name} must be {bound}, got {value}")
+        # concrete values are checked here (JAX and NumPy scalars and arrays too); traced
+        # ones (vmapped over runs) are the caller's
+        check_fields(self, ENV_FIELDS, pytree=True)
+
+
+ENV_FIELDS = {
+    "noise_prob": Number(0.0, 1.0),
+    "max_steps": Number(1, MAX_STEPS, whole=True),
+    "random_start": Flag(),
+    "goal_reward": Number(-REWARD_BOUND, REWARD_BOUND),
+    "crash_reward": Number(-REWARD_BOUND, REWARD_BOUND),
+    "step_reward": Number(-REWARD_BOUND, REWARD_BOUND),
+    "collision": Choice(COLLISION_RULES),
+    "discount": Number(0.0, 1.0, open_low=True),
+    "penalize_standing_still": Flag(),
+}
 
 
 @struct.dataclass

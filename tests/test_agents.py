@@ -262,11 +262,11 @@ def test_default_starts_and_config_errors(env):
         RunConfig(learner="sarsa")
     with pytest.raises(ValueError, match="replay must be one of"):
         DQNConfig(replay="prioritised")
-    with pytest.raises(ValueError, match="batch_size must be positive"):
+    with pytest.raises(ValueError, match="batch_size must lie in"):
         DQNConfig(batch_size=0)
-    with pytest.raises(ValueError, match="capacity must lie in"):
+    with pytest.raises(ValueError, match="capacity must be at least batch_size"):
         DQNConfig(capacity=100)  # below the batch size
-    with pytest.raises(ValueError, match="need gae_lambda"):
+    with pytest.raises(ValueError, match="gae_lambda must lie in"):
         PPOConfig(gae_lambda=2.0)
 
 

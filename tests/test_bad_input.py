@@ -66,9 +66,9 @@ def test_traced_actions_are_checked_under_checkify():
     [
         (lambda: DQNConfig(eps_decay=1.005), "eps_decay must lie in"),
         (lambda: DQNConfig(eps_decay=0.0), "eps_decay must lie in"),
-        (lambda: DQNConfig(hidden=(0,)), "positive layer sizes"),
-        (lambda: DQNConfig(hidden=(-5,)), "positive layer sizes"),
-        (lambda: PPOConfig(hidden=()), "positive layer sizes"),
+        (lambda: DQNConfig(hidden=(0,)), "hidden must be a non-empty list of whole numbers"),
+        (lambda: DQNConfig(hidden=(-5,)), "hidden must be a non-empty list of whole numbers"),
+        (lambda: PPOConfig(hidden=()), "hidden must be a non-empty list of whole numbers"),
         (lambda: StageConfig(method="eid", eps=1e-5), "more than an int32"),
         (
             lambda: RunConfig(
@@ -84,8 +84,8 @@ def test_configs_check_their_ranges_at_construction(make, message):
 
 
 def test_a_pseudo_budget_larger_than_the_state_space_is_refused_before_training():
-    stage = StageConfig(method="eidp", strategy="random", limit="single", W=100, U=100, B=10**7)
-    with pytest.raises(ValueError, match="B = 10000000 pseudo initial states exceed the"):
+    stage = StageConfig(method="eidp", strategy="random", limit="single", W=100, U=100, B=10**6)
+    with pytest.raises(ValueError, match="B = 1000000 pseudo initial states exceed the"):
         Run(RunConfig(map="barto-small", episodes=200, seeds=1, snapshot_every=100, stage=stage))
 
 

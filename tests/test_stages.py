@@ -56,9 +56,9 @@ def test_formulas():
         ({"method": "eid", "strategy": "random", "limit": "single"}, "does not restart"),
         ({"method": "eidp", "limit": "single"}, "needs strategy"),
         ({"method": "eidp", "strategy": "random"}, "needs limit"),
-        ({"method": "eidp", "strategy": "random", "limit": "single", "B": 0}, "B must be at least 1"),
+        ({"method": "eidp", "strategy": "random", "limit": "single", "B": 0}, "B must lie in"),
         ({"psi_min": 0.7, "psi_max": 0.5}, "psi bounds"),
-        ({"psi_min": -0.1}, "psi bounds"),
+        ({"psi_min": -0.1}, "psi_min must lie in"),
         ({"W": 150, "L": 100}, "multiples of L"),
         ({"method": "sometimes"}, "method must be one of"),
     ],
@@ -251,7 +251,12 @@ def test_value_drop_at_the_step_cap_follows_the_learners_rule(cap_terminal):
     )
     ctx = SimpleNamespace(env=env, env_params=EnvParams(), learner=learner)
     pos = jnp.asarray(env.track.start_cells[0])
-    item = SimpleNamespace(next_pos=pos, next_vel=jnp.zeros(2, jnp.int32), outcome=jnp.int32(STEP_CAP))
+    item = SimpleNamespace(
+        vel=jnp.ones(2, jnp.int32),
+        next_pos=pos,
+        next_vel=jnp.zeros(2, jnp.int32),
+        outcome=jnp.int32(STEP_CAP),
+    )
     c = Candidates(
         count=jnp.zeros(3, jnp.int32), qual=jnp.full(3, -jnp.inf), ring=jnp.zeros(1, jnp.int32),
         ep_t=jnp.int32(0), rnd=None,

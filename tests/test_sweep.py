@@ -149,7 +149,7 @@ def test_colliding_agent_folders_and_an_out_that_is_a_file_are_refused(tmp_path)
         ("seeds = 2", "seeds = true", "seeds = True is not of type int"),
         ("batch_size = 64", 'batch_size = 64\nhidden = "64"', "[dqn]: hidden = '64' is not of type tuple"),
         ("noise = 0.1", 'noise = "abc"', "[[maps]] #1: noise = 'abc' is not of type float"),
-        ("snapshot_every = 100", "snapshot_every = 0", "snapshot_every must be positive"),
+        ("snapshot_every = 100", "snapshot_every = 0", "snapshot_every must lie in"),
         ('name = "DQN"', 'name = "DQN {foo}"', "agent name template 'DQN {foo}': no setting 'foo'"),
         ('limit = "single"', 'limt = "single"', "unknown key 'limt'; did you mean 'limit'?"),
     ],

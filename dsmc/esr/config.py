@@ -10,11 +10,35 @@ import numpy as np
 
 from agents.dqn import DQN, DQNConfig
 from agents.ppo import PPOConfig
-from dsmc.esr.stages import StageConfig
+from dsmc.esr.stages import MAX_EPISODES, StageConfig
 from racetrack_jax import COLLISION_RULES, EnvParams, Racetrack, load_track
+from racetrack_jax.env import MAX_STEPS
+from racetrack_jax.fields import INT32_MAX, Choice, Flag, Instance, Number, Text, check_fields
 
 LEARNERS = ("dqn", "dqnpr", "ppo")
 DIVERGENCE_ACTIONS = ("stop", "mark")
+
+
+MAX_SEEDS = 1024  # seeds of one run (one vmapped batch)
+
+RUN_FIELDS = {
+    "map": Text(),
+    "noise": Number(0.0, 1.0),
+    "random_start": Flag(),
+    "max_steps": Number(1, MAX_STEPS, whole=True),
+    "episodes": Number(1, MAX_EPISODES, whole=True),
+    "seeds": Number(1, MAX_SEEDS, whole=True),
+    "first_seed": Number(0, INT32_MAX - MAX_SEEDS, whole=True),
+    "learner": Choice(LEARNERS),
+    "stage": Instance(StageConfig),
+    "dqn": Instance(DQNConfig),
+    "ppo": Instance(PPOConfig),
+    "snapshot_every": Number(1, MAX_EPISODES, whole=True),
+    "collision": Choice(COLLISION_RULES),
+    "penalize_standing_still": Flag(),
+    "on_divergence": Choice(DIVERGENCE_ACTIONS),
+    "shard_seeds": Flag(),
+}
 
 
 def replay_mode(learner: str, stage: StageConfig) -> str:
@@ -48,22 +72,13 @@ class RunConfig:
     shard_seeds: bool = False  # lay the seed axis over the local devices
 
     def __post_init__(self):
-        if self.episodes < 1 or self.seeds < 1 or self.max_steps < 1 or self.snapshot_every < 1:
-            raise ValueError("episodes, seeds, max_steps and snapshot_every must be positive")
-        if isinstance(self.first_seed, bool) or not isinstance(self.first_seed, int) or self.first_seed < 0:
-            raise ValueError(f"first_seed must be a whole number >= 0, got {self.first_seed!r}")
-        if not 0 <= self.noise <= 1:
-            raise ValueError(f"noise must lie in [0, 1], got {self.noise}")
-        for name, allowed in (
-            ("learner", LEARNERS),
-            ("collision", COLLISION_RULES),
-            ("on_divergence", DIVERGENCE_ACTIONS),
-        ):
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        check_fields(self, RUN_FIELDS)
+        if self.episodes * self.max_steps > INT32_MAX:
+            raise ValueError(
+                f"RunConfig: episodes x max_steps ({self.episodes} x {self.max_steps}) must stay within "
+                f"{INT32_MAX} (a seed's steps are counted in int32)"
+            )
         stage = self.stage
-        if not isinstance(self.penalize_standing_still, bool):
-            raise ValueError(f"penalize_standing_still must be a bool, got {self.penalize_standing_still!r}")
         if self.penalize_standing_still and stage.staged and stage.prop != "grp":
             raise ValueError(
                 "penalize_standing_still changes the returns, which R stages rescale from [crash, goal] "

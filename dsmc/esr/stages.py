@@ -13,6 +13,7 @@ from flax import struct
 from dsmc.bounds import sample_size
 from dsmc.exact import policy_values
 from dsmc.smc import rollout_sums
+from racetrack_jax.fields import Choice, Number, check_fields
 from racetrack_jax.policy import TablePolicy
 
 METHODS = ("none", "eid", "epr", "eidp", "eprp")
@@ -20,6 +21,7 @@ PROPERTIES = ("grp", "return")
 STRATEGIES = ("random", "crash", "value", "novelty")
 LIMITS = ("single", "regions2", "regions3", "max")
 ENGINES = ("smc", "exact")
+MAX_EPISODES = 10**8  # the most episodes a stage schedule may name (the thesis's runs: 4 x 10^5)
 EIDP_SHARES = ("psi", "joint")
 CANDIDATE_SETS = ("set", "multiset")
 
@@ -74,15 +76,7 @@ class StageConfig:
     candidates: str = "set"
 
     def __post_init__(self):
-        for name, allowed in (
-            ("method", METHODS),
-            ("prop", PROPERTIES),
-            ("evaluation", ENGINES),
-            ("eidp_share", EIDP_SHARES),
-            ("candidates", CANDIDATE_SETS),
-        ):
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        check_fields(self, STAGE_FIELDS)
         if self.restarts:
             if self.strategy not in STRATEGIES:
                 raise ValueError(f"{self.method} needs strategy in {STRATEGIES}, got {self.strategy!r}")
@@ -93,24 +87,17 @@ class StageConfig:
                 f"strategy and limit choose pseudo initial states; method {self.method!r} does not restart "
                 "(use eidp or eprp)"
             )
-        if self.B is not None and self.B < 1:
-            raise ValueError(f"B must be at least 1, got {self.B}")
         psi_min = self.psi_floor("dqn")
         if not (0 <= psi_min <= 1 and 0 <= self.psi_max <= 1 and psi_min <= 1 - self.psi_max):
             raise ValueError(
                 f"psi bounds must lie in [0, 1] with psi_min <= 1 - psi_max, got {psi_min} and {self.psi_max}"
             )
-        for name in ("W", "U"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be non-negative")
         if self.block < 1 or self.U % self.block or self.W % self.block:
             raise ValueError(f"W ({self.W}) and U ({self.U}) must be multiples of L ({self.block}), L >= 1")
         if self.restarts and self.U < self.block:
             raise ValueError("U must be at least L")
-        if self.crash_n < 1 or self.eps_p < 0 or self.alpha <= 0:
-            raise ValueError("need crash_n >= 1, eps_p >= 0 and alpha > 0")
-        if not 0 < self.kappa < 1 or self.error <= 0:
-            raise ValueError("need eps > 0 and kappa in (0, 1)")
+        if not self.kappa < 1:
+            raise ValueError(f"StageConfig.kappa must lie in (0, 1), got {self.kappa}")
         reward_range = 1.0 if self.prop == "grp" else 120.0  # goal - crash reward (section 2.4)
         if sample_size(self.error, self.kappa, reward_range) > 2**31 - 1:
             raise ValueError(
@@ -148,6 +135,28 @@ class StageConfig:
     def needs_region_priorities(self) -> bool:
         """EPR and EPRP set each transition's replay priority from its start region."""
         return self.method in ("epr", "eprp")
+
+
+STAGE_FIELDS = {
+    "method": Choice(METHODS),
+    "prop": Choice(PROPERTIES),
+    "strategy": Choice(STRATEGIES, optional=True),
+    "limit": Choice(LIMITS, optional=True),
+    "W": Number(0, MAX_EPISODES, whole=True),
+    "L": Number(1, MAX_EPISODES, whole=True, optional=True),
+    "U": Number(0, MAX_EPISODES, whole=True),
+    "B": Number(1, 1 << 20, whole=True, optional=True),
+    "psi_min": Number(0.0, 1.0, optional=True),
+    "psi_max": Number(0.0, 1.0),
+    "eps_p": Number(0.0, 1e3),
+    "alpha": Number(0.0, 100.0, open_low=True),
+    "crash_n": Number(1, 1 << 16, whole=True),
+    "eps": Number(0.0, 1e3, open_low=True, optional=True),
+    "kappa": Number(0.0, 1.0, open_low=True),
+    "evaluation": Choice(ENGINES),
+    "eidp_share": Choice(EIDP_SHARES),
+    "candidates": Choice(CANDIDATE_SETS),
+}
 
 
 # --- formulas -------------------------------------------------------------------------
