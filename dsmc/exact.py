@@ -263,18 +263,22 @@ def policy_actions(policy, obs: jax.Array) -> jax.Array:
     return policy(obs)
 
 
-@jax.jit
-def _exact_jit(succ, outcome, obs, policy, params):
-    return policy_values(succ, outcome, policy_actions(policy, obs), params)
+_actions_jit = jax.jit(policy_actions)
+_values_jit = jax.jit(policy_values)
 
 
 def exact(env: Racetrack, params: EnvParams, policy) -> ExactValues:
     """Exact GRP, expected discounted return and return variance of ``policy`` from every
     state reachable from rest (a fresh episode of at most max_steps steps from each)."""
     space = state_space(env, params.collision)
-    grp, ret, var = _exact_jit(
-        jnp.asarray(space.succ), jnp.asarray(space.outcome), space.observations(), as_policy(policy), params
-    )
+    actions = _actions_jit(as_policy(policy), space.observations())
+    bad = np.asarray((actions < 0) | (actions >= N_ACTIONS))
+    if bad.any():
+        raise ValueError(
+            f"the policy returned actions outside 0..8 at {int(bad.sum())} states, e.g. "
+            f"{int(np.asarray(actions)[bad][0])}: a policy's actions are integers in 0..8"
+        )
+    grp, ret, var = _values_jit(jnp.asarray(space.succ), jnp.asarray(space.outcome), actions, params)
     return ExactValues(grp=grp, ret=ret, var=var, index=space.index)
 
 

@@ -16,6 +16,7 @@ from dsmc.bounds import hoeffding_half_width, sample_size
 from racetrack_jax import (
     CRASHED,
     GOAL_REACHED,
+    N_ACTIONS,
     NOOP_ACTION,
     RUNNING,
     STEP_CAP,
@@ -44,6 +45,13 @@ class EvalResult:
     mean_length: jax.Array
     runs: int = struct.field(pytree_node=False)
     half_width: float = struct.field(pytree_node=False)
+
+
+def _check_actions(invalid: int) -> None:
+    if invalid:
+        raise ValueError(
+            f"the policy returned actions outside 0..8 in {invalid} steps: a policy's actions are integers in 0..8"
+        )
 
 
 def metric_range(metric: str, params: EnvParams) -> float:
@@ -94,7 +102,9 @@ def rollout_sums(env, params, policy, pos, vel, key, runs: int, chunk: int = DEF
     is 0 and standing still is not penalised. Such an episode is recorded as capped after ``max_steps`` steps, as stepping it
     out would record it, without the steps (early in training most greedy policies stand
     still at the start, and every run from there took ``max_steps`` steps).
-    Returns dict of float32[N]: goal, crash, cap, ret, ret_sq, length.
+    Returns dict of float32[N]: goal, crash, cap, ret, ret_sq, length; and ``invalid``, the
+    number of steps whose action lay outside 0..8 (the environment would act on a clamped one:
+    ``evaluate`` refuses such a policy).
     """
     n_states = pos.shape[0]
     total = n_states * runs
@@ -117,6 +127,7 @@ def rollout_sums(env, params, policy, pos, vel, key, runs: int, chunk: int = DEF
         action = act(policy, env.get_obs(state), state.t)
         noisy = env.sample_noise(prng.fold_in(key, carry["t"]), params, (slots,))
         stands = stationary & costless & (action == NOOP_ACTION) & (state.vel == 0).all(-1)
+        invalid = carry["invalid"] + jnp.sum(((action < 0) | (action >= N_ACTIONS)) & ~state.done)
         _, state, reward, _, _ = env.step_with_noise(state, action, noisy, params)
         stands = stands & (state.outcome == RUNNING)
         state = state.replace(
@@ -158,6 +169,7 @@ def rollout_sums(env, params, policy, pos, vel, key, runs: int, chunk: int = DEF
             "next": carry["next"] + finished.sum(),
             "t": carry["t"] + 1,
             "sums": sums,
+            "invalid": invalid,
         }
 
     episode = jnp.arange(slots)
@@ -170,9 +182,10 @@ def rollout_sums(env, params, policy, pos, vel, key, runs: int, chunk: int = DEF
         "next": jnp.int32(slots),
         "t": jnp.int32(0),
         "sums": jnp.zeros((n_states, len(SUMS))),
+        "invalid": jnp.int32(0),
     }
-    sums = jax.lax.while_loop(cond, body, carry)["sums"]
-    return {name: sums[:, k] for k, name in enumerate(SUMS)}
+    out = jax.lax.while_loop(cond, body, carry)
+    return {name: out["sums"][:, k] for k, name in enumerate(SUMS)} | {"invalid": out["invalid"]}
 
 
 def summarize(sums, runs: int, half_width: float) -> EvalResult:
@@ -234,6 +247,7 @@ def evaluate(
     policy, n_states = as_policy(policy), pos.shape[0]
     if batch is None or batch >= n_states:
         sums = _evaluate_sums(env, params, policy, jnp.asarray(pos), jnp.asarray(vel), key, runs, chunk)
+        _check_actions(int(sums.pop("invalid")))
         if progress is not None:
             progress(n_states, n_states)
     else:
@@ -244,6 +258,7 @@ def evaluate(
                 env, params, policy, jnp.asarray(pos[take]), jnp.asarray(vel[take]),
                 jax.random.fold_in(key, b), runs, chunk,
             )  # fmt: skip
+            _check_actions(int(part.pop("invalid")))
             parts.append({k: np.asarray(v)[: n_states - first] for k, v in part.items()})
             if progress is not None:
                 progress(min(first + batch, n_states), n_states)

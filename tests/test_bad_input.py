@@ -166,3 +166,19 @@ def test_crash_candidates_refuses_a_folder_without_the_snapshot(tmp_path, capsys
     assert "holds no call file of episode 300" in capsys.readouterr().err
     assert crash_candidates.main([str(tiny), str(tmp_path / "run"), "250"]) == 2
     assert "no snapshot at episode 250" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("bad", [-1, 9, -9])
+def test_a_policy_with_actions_outside_0_to_8_is_refused_by_dsmc(bad):
+    import dsmc
+
+    env = Racetrack(load_track("barto-small"))
+    params = EnvParams(noise_prob=0.1, max_steps=20)
+    policy = lambda obs: jnp.full(obs.shape[:-1], bad, jnp.int32)
+    with pytest.raises(ValueError, match="actions outside 0..8"):
+        dsmc.exact(env, params, policy)
+    pos, vel = dsmc.start_states(env)
+    with pytest.raises(ValueError, match="actions outside 0..8"):
+        dsmc.evaluate(env, params, policy, pos, vel, jax.random.key(0), runs=4)
+    with pytest.raises(ValueError, match="actions outside 0..8"):
+        dsmc.evaluate(env, params, policy, pos, vel, jax.random.key(0), runs=4, batch=2)
