@@ -213,3 +213,26 @@ def test_train_runs_a_whole_config_as_a_pure_function_of_its_key():
     np.testing.assert_array_equal(records["discounted_return"], again["discounted_return"])
     np.testing.assert_array_equal(np.asarray(final.episodes), 200)
     assert records["blocks"]["psi"].shape == (2, 2) and len(records["useful_fraction"]) == 2
+
+
+def test_a_seed_done_with_the_run_leaves_the_batch_and_the_others_go_on_alike(monkeypatch):
+    """With LEAVE_AFTER 0 a done seed leaves at once: the batch shrinks, the work counted
+    is then every step taken, and each seed's run is the one it has in the full batch."""
+    from dsmc.esr import driver
+
+    run = _run(episodes=300, seeds=3, method="none")
+    full_state, full = _execute(run)
+    monkeypatch.setattr(driver, "LEAVE_AFTER", 0)
+    rows_seen = []
+    state = run.init(jax.random.key(0))
+    left = []
+    for _, result in run.calls(state):
+        left.append(result)
+        rows_seen.append(len(state.rows))
+    assert min(rows_seen) < 3 or len(state.rows) < 3  # someone left before the end
+    for a, b in zip(full, left, strict=True):
+        jax.tree.map(np.testing.assert_array_equal, a.records, b.records)
+        jax.tree.map(np.testing.assert_array_equal, a.params, b.params)
+    jax.tree.map(
+        np.testing.assert_array_equal, full_state.learner.params, run.all_seeds(state).learner.params
+    )

@@ -26,6 +26,10 @@ from dsmc.esr.divergence import watch_divergence
 from dsmc.esr.hooks import ESRHooks
 from racetrack_jax import Racetrack, load_track
 
+# Seeds done with the run leave the batch once a seed still training has this many episodes
+# to go: about ten calls at the thesis's settings, against one compilation of the loop.
+LEAVE_AFTER = 10_000
+
 
 @dataclasses.dataclass(frozen=True)
 class Call:
@@ -236,7 +240,9 @@ class Run:
         in the consumer). Seeds never wait: each jitted call steps until some seed reaches
         the end of its current planned call; that seed's results are kept and it goes on;
         a seed done with the run stays in the batch without moving (one program for the
-        whole run, where a smaller batch would compile another)."""
+        whole run, where a smaller batch would compile another) until the seeds still
+        training have ``LEAVE_AFTER`` episodes or more to go: then it leaves the batch
+        (``_leave_batch``), which pays for one compilation."""
         plan = self.plan()
         while state.emitted < len(plan):
             if all(state.position[s] > state.emitted for s in state.position):
@@ -245,7 +251,27 @@ class Run:
                 state.useful = state.computed = 0
                 yield state.emitted - 1, result
                 continue
+            self._leave_batch(state, plan)
             self._step(state, plan)
+
+    def _leave_batch(self, state: RunState, plan: list[Call]) -> None:
+        """Drop the rows of seeds done with the run from the batch when a seed still training
+        has at least ``LEAVE_AFTER`` episodes to go. A seed's episodes can run several times
+        as long as another's (a policy that waits at the step cap against one that crashes
+        at once: PPO on river-deadend, DQN at noise 0), so the done ones would otherwise be
+        computed, not stepping, for much of the run. The decision depends on the run's state
+        only, so a resumed run (whose checkpoint holds every seed) leaves the same way."""
+        done = [i for i, seed in enumerate(state.rows) if state.position[seed] == len(plan)]
+        if not done or len(done) == len(state.rows):
+            return
+        episodes = np.asarray(state.loop.episodes)
+        keep = [i for i in range(len(state.rows)) if i not in done]
+        if max(plan[-1].end - int(episodes[i]) for i in keep) < LEAVE_AFTER:
+            return
+        state.loop = _take(state.loop, keep)
+        if self.config.shard_seeds:
+            state.loop = loop.shard_seeds(state.loop, len(keep))
+        state.rows = [state.rows[i] for i in keep]
 
     def run(self, state: RunState, on_call: Callable | None = None) -> RunState:
         """The whole run from ``state``: ``on_call(index, result, state)`` after each call."""
