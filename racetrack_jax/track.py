@@ -186,15 +186,20 @@ def load_track(name_or_path: str | Path, *, surround_with_walls: bool = False) -
     return Track(name=path.stem, grid=grid, features=compute_features(grid))
 
 
+MAX_CELLS = 4_000_000  # cells of a track: racetrackgym's largest map has 99,000
+
+
 def parse_track_text(text: str, *, source: str = "<string>") -> np.ndarray:
     """The int8[H, W] cell grid of a track file's text; raises TrackError on bad input."""
     lines = text.splitlines()
     header = lines[0].split() if lines else []
-    if len(header) != 3 or header[0] != "dim:" or not all(h.isdigit() for h in header[1:]):
-        raise TrackError(f"{source}:1:1: expected the header 'dim: HEIGHT WIDTH'")
+    if len(header) != 3 or header[0] != "dim:" or not all(h.isascii() and h.isdigit() for h in header[1:]):
+        raise TrackError(f"{source}:1:1: expected the header 'dim: HEIGHT WIDTH' (decimal digits)")
     height, width = int(header[1]), int(header[2])
     if height < 1 or width < 1:
         raise TrackError(f"{source}:1:1: height and width must be positive")
+    if height * width > MAX_CELLS:
+        raise TrackError(f"{source}:1:1: {height} x {width} cells, more than the {MAX_CELLS:,} a track may have")
     rows = [line.rstrip() for line in lines[1:]]
     while len(rows) > height and not rows[-1]:
         rows.pop()

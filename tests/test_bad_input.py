@@ -182,3 +182,12 @@ def test_a_policy_with_actions_outside_0_to_8_is_refused_by_dsmc(bad):
         dsmc.evaluate(env, params, policy, pos, vel, jax.random.key(0), runs=4)
     with pytest.raises(ValueError, match="actions outside 0..8"):
         dsmc.evaluate(env, params, policy, pos, vel, jax.random.key(0), runs=4, batch=2)
+
+
+@pytest.mark.parametrize("seeds", [[], [0, 0], [-1], [1.5]])
+def test_train_refuses_seeds_that_are_no_seeds(seeds):
+    from dsmc.esr import train
+
+    config = RunConfig(map="barto-small", episodes=200, seeds=1, snapshot_every=100)
+    with pytest.raises(ValueError, match="seeds must be distinct whole numbers >= 0"):
+        train(config, jax.random.key(0), seeds=seeds)

@@ -21,12 +21,17 @@ def test_every_benchmark_parses_its_defaults(name):
         ["env", "--noise", "2"],
         ["replay", "--log-capacity", "40"],
         ["env", "--log-capacity", "12"],  # another measurement's option
+        ["env", "--seconds", "inf"],
+        ["env", "--seconds", "nan"],
+        ["env", "--sec", "1"],  # no abbreviated flags
+        ["env", "--out", "{file}"],
     ],
 )
-def test_bad_arguments_exit_2(argv, capsys):
+def test_bad_arguments_exit_2(argv, capsys, tmp_path):
+    (tmp_path / "file").write_text("a file")
     with pytest.raises(SystemExit) as exc:
-        parse_args(argv)
-    assert exc.value.code == 2
+        parse_args([a.replace("{file}", str(tmp_path / "file")) for a in argv])
+    assert exc.value.code == 2 and "error:" in capsys.readouterr().err
 
 
 def test_replay_benchmark_writes_its_figures(tmp_path):

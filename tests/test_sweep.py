@@ -278,3 +278,25 @@ def test_default_jobs_follow_the_cores_this_process_may_use(monkeypatch):
     assert executors.usable_cores() == 1 and executors.default_jobs(4) == 1
     monkeypatch.setattr(executors.os, "sched_getaffinity", lambda pid: {0, 1, 2}, raising=False)
     assert executors.default_jobs(2) == 2 and executors.default_jobs(5) == 3
+
+
+def test_run_folders_are_told_apart_by_map_file_noise_and_length(tmp_path):
+    from experiments.sweep.folder import run_slug
+
+    assert run_slug("EIDP-G random max", "river-deadend", 0.5) == "EIDP-G_random_max__river-deadend__0.5"  # kept
+    assert run_slug("DQN", "maze", 0.0) == "DQN__maze__0"
+    assert run_slug("DQN", "a/foo.track", 0.1) != run_slug("DQN", "b/foo.track", 0.1)
+    assert run_slug("DQN", "maze", 0.1000004) != run_slug("DQN", "maze", 0.1000001)
+    assert len(run_slug("A" * 400, "maze", 0.25).encode()) < 255
+    assert run_slug("A" * 400, "maze", 0.25) != run_slug("A" * 399 + "B", "maze", 0.25)
+    # two maps (and two noises) whose folders would meet are refused before any work
+    for name in ("x y", "x_y"):
+        (tmp_path / f"{name}.track").write_text("dim: 3 5\nxxxxx\nsg..x\nxxxxx\n")
+    both = f'[[maps]]\nname = "{tmp_path}/x y.track"\nnoise = 0.1\n\n[[maps]]\nname = "{tmp_path}/x_y.track"\nnoise = 0.1\n'
+    preset = tmp_path / "two.toml"
+    text = TINY.read_text()
+    start = text.index("[[maps]]")
+    end = text.index("[stage]")
+    preset.write_text(text[:start] + both + "\n" + text[end:])
+    slugs = {job.slug for job in build_jobs(load_preset(str(preset)))}
+    assert len(slugs) == 4  # 2 agents x 2 maps, each in a folder of its own

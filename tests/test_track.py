@@ -88,3 +88,12 @@ def test_binary_or_non_utf8_track_is_a_track_error(tmp_path):
     nul.write_bytes(b"dim: 1 2\n\x00s\n")
     with pytest.raises(TrackError, match="NUL bytes"):
         load_track(nul)
+
+
+def test_a_header_of_other_digits_or_too_many_cells_is_a_track_error():
+    from racetrack_jax.track import parse_track_text
+
+    with pytest.raises(TrackError, match="expected the header 'dim: HEIGHT WIDTH'"):
+        parse_track_text("dim: ² 3\nxxx\n")
+    with pytest.raises(TrackError, match="more than the"):
+        parse_track_text("dim: 100000 100000\n")

@@ -9,6 +9,7 @@ asserts a speed. Each measurement has its own options (``... NAME --help``).
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -19,10 +20,12 @@ MEASUREMENTS = {"env": env, "dsmc": evaluation, "train": train, "replay": replay
 
 
 def parse_args(argv):
-    parser = argparse.ArgumentParser(prog="python -m experiments.bench", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m experiments.bench", description=__doc__.split("\n\n")[0], allow_abbrev=False
+    )
     names = parser.add_subparsers(dest="name", required=True, metavar="NAME")
     for name, module in MEASUREMENTS.items():
-        sub = names.add_parser(name, help=module.__doc__.split("\n\n")[0].replace("\n", " "))
+        sub = names.add_parser(name, help=module.__doc__.split("\n\n")[0].replace("\n", " "), allow_abbrev=False)
         sub.add_argument("--out", type=Path, default=Path("bench-results"), help="folder for the JSON result")
         sub.add_argument("--map", default="maze", help="racetrackgym map name")
         sub.add_argument("--noise", type=float, default=0.25, help="noise probability")
@@ -38,6 +41,10 @@ def parse_args(argv):
             and value <= 0
         ):
             parser.error(f"--{name.replace('_', '-')} must be positive")
+        if isinstance(value, float) and not math.isfinite(value):
+            parser.error(f"--{name.replace('_', '-')} must be finite, got {value}")
+    if args.out.exists() and not args.out.is_dir():
+        parser.error(f"--out {args.out} is a file, not a folder")
     if getattr(args, "w", 0) < 0:
         parser.error("--w must be non-negative")
     if not 0.0 <= args.noise <= 1.0:

@@ -22,6 +22,7 @@ import csv
 import dataclasses
 import fcntl
 import io
+import hashlib
 import json
 import os
 import pickle
@@ -38,11 +39,28 @@ from dsmc.esr import CallResult, Checkpoint, RunConfig
 from experiments.sweep.errors import SweepError
 
 
+MAX_PART = 96  # characters of a folder name's agent or map part (file names stop at 255 bytes)
+
+
 def run_slug(agent: str, map_name: str, noise: float) -> str:
-    """The folder name of the run of ``agent`` on ``map_name`` at ``noise``: one folder per
-    (agent, map, noise), whatever characters the names hold."""
+    """The folder name of the run of ``agent`` on ``map_name`` at ``noise``: characters
+    other than letters, digits and ``.=-`` become ``_``. A track file's part is its stem and
+    a short hash of its path (two files of one stem stay apart), a noise that ``%g`` does
+    not hold exactly is written in full, and a part longer than ``MAX_PART`` is cut and
+    hashed (file names stop at 255 bytes). Names that clean alike ("x y", "x_y") still
+    meet: ``presets.build_jobs`` refuses a grid with two jobs in one folder."""
     clean = lambda text: re.sub(r"[^A-Za-z0-9.=-]+", "_", text).strip("_")
-    return f"{clean(agent)}__{clean(Path(map_name).stem if map_name.endswith('.track') else map_name)}__{noise:g}"
+    digest = lambda text: hashlib.sha1(text.encode()).hexdigest()[:8]
+
+    def bounded(text: str, cleaned: str) -> str:
+        return cleaned if len(cleaned) <= MAX_PART else f"{cleaned[:MAX_PART]}-{digest(text)}"
+
+    if map_name.endswith(".track"):
+        track = f"{bounded(map_name, clean(Path(map_name).stem))}-{digest(map_name)}"
+    else:
+        track = bounded(map_name, clean(map_name))
+    noise_text = f"{noise:g}" if float(f"{noise:g}") == noise else repr(float(noise))
+    return f"{bounded(agent, clean(agent))}__{track}__{noise_text}"
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:

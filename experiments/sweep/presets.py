@@ -259,13 +259,18 @@ def build_jobs(
                     jobs.append(Job(agent=agent["name"], map=map_name, config=config))
             except (TypeError, ValueError) as err:
                 raise SweepError(f"{source}: agent {agent['name']!r}: {err}") from err
-    folders: dict[str, str] = {}
-    for job in jobs:  # folder names must tell agents apart ("DQN a" and "DQN_a" would share one)
-        other = folders.setdefault(job.slug, job.agent)
-        if other != job.agent:
-            raise SweepError(
-                f"agents {other!r} and {job.agent!r} map to the same folder {job.slug!r}: rename one"
-            )
+    folders: dict[str, tuple] = {}
+    for job in jobs:  # one folder per job ("DQN a" and "DQN_a" would share one, as could maps)
+        identity = (job.agent, job.map, job.config.noise)
+        other = folders.setdefault(job.slug, identity)
+        if other != identity:
+            if other[0] != job.agent:
+                what = f"agents {other[0]!r} and {job.agent!r}"
+            elif other[1] != job.map:
+                what = f"maps {other[1]!r} and {job.map!r} (agent {job.agent!r})"
+            else:
+                what = f"noises {other[2]!r} and {job.config.noise!r} (agent {job.agent!r} on {job.map!r})"
+            raise SweepError(f"{what} map to the same folder {job.slug!r}: rename one")
     return jobs
 
 
