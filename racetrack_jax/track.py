@@ -199,7 +199,9 @@ def parse_track_text(text: str, *, source: str = "<string>") -> np.ndarray:
     if height < 1 or width < 1:
         raise TrackError(f"{source}:1:1: height and width must be positive")
     if height * width > MAX_CELLS:
-        raise TrackError(f"{source}:1:1: {height} x {width} cells, more than the {MAX_CELLS:,} a track may have")
+        raise TrackError(
+            f"{source}:1:1: {height} x {width} cells, more than the {MAX_CELLS:,} a track may have"
+        )
     rows = [line.rstrip() for line in lines[1:]]
     while len(rows) > height and not rows[-1]:
         rows.pop()

@@ -283,7 +283,9 @@ def test_default_jobs_follow_the_cores_this_process_may_use(monkeypatch):
 def test_run_folders_are_told_apart_by_map_file_noise_and_length(tmp_path):
     from experiments.sweep.folder import run_slug
 
-    assert run_slug("EIDP-G random max", "river-deadend", 0.5) == "EIDP-G_random_max__river-deadend__0.5"  # kept
+    assert (
+        run_slug("EIDP-G random max", "river-deadend", 0.5) == "EIDP-G_random_max__river-deadend__0.5"
+    )  # kept
     assert run_slug("DQN", "maze", 0.0) == "DQN__maze__0"
     assert run_slug("DQN", "a/foo.track", 0.1) != run_slug("DQN", "b/foo.track", 0.1)
     assert run_slug("DQN", "maze", 0.1000004) != run_slug("DQN", "maze", 0.1000001)

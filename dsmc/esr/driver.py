@@ -176,7 +176,11 @@ class Run:
         first_seed + i), so that a run with ``first_seed = 3`` trains what seeds 3.. of a
         larger run would: seed batches of one experiment run apart and add up)."""
         seeds = list(range(self.config.seeds)) if seeds is None else list(seeds)
-        if not seeds or len(set(seeds)) != len(seeds) or not all(isinstance(s, int | np.integer) and s >= 0 for s in seeds):
+        if (
+            not seeds
+            or len(set(seeds)) != len(seeds)
+            or not all(isinstance(s, int | np.integer) and s >= 0 for s in seeds)
+        ):
             raise ValueError(f"seeds must be distinct whole numbers >= 0, at least one, got {seeds!r}")
         starts = self.hooks.initial_starts() if self.staged else uniform_starts(self.original_pos)
         esr_init = self.hooks.init if self.staged else None

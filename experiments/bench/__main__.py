@@ -25,7 +25,9 @@ def parse_args(argv):
     )
     names = parser.add_subparsers(dest="name", required=True, metavar="NAME")
     for name, module in MEASUREMENTS.items():
-        sub = names.add_parser(name, help=module.__doc__.split("\n\n")[0].replace("\n", " "), allow_abbrev=False)
+        sub = names.add_parser(
+            name, help=module.__doc__.split("\n\n")[0].replace("\n", " "), allow_abbrev=False
+        )
         sub.add_argument("--out", type=Path, default=Path("bench-results"), help="folder for the JSON result")
         sub.add_argument("--map", default="maze", help="racetrackgym map name")
         sub.add_argument("--noise", type=float, default=0.25, help="noise probability")

@@ -21,8 +21,8 @@ from __future__ import annotations
 import csv
 import dataclasses
 import fcntl
-import io
 import hashlib
+import io
 import json
 import os
 import pickle
@@ -37,7 +37,6 @@ import numpy as np
 from agents import replay
 from dsmc.esr import CallResult, Checkpoint, RunConfig
 from experiments.sweep.errors import SweepError
-
 
 MAX_PART = 96  # characters of a folder name's agent or map part (file names stop at 255 bytes)
 
