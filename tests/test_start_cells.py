@@ -30,3 +30,13 @@ def test_no_abbreviated_flag(capsys):
     with pytest.raises(SystemExit) as stop:
         start_cells.main([".", "--jso", "x.json"])
     assert stop.value.code == 2 and "error:" in capsys.readouterr().err
+
+
+def test_a_run_records_the_versions_and_the_cpu_it_ran_with(finished_tiny_run):
+    import platform
+
+    import jax
+
+    process = finished_tiny_run.summary["process"]
+    assert process["jax"] == jax.__version__ and process["python"] == platform.python_version()
+    assert process["cpu"] and process["backend"] == jax.default_backend()

@@ -3,7 +3,9 @@ after each call), then evaluate its snapshots and write its summary."""
 
 from __future__ import annotations
 
+import importlib.metadata
 import os
+import platform
 import socket
 import sys
 import time
@@ -128,9 +130,33 @@ def run_job(job: Job, out: Path, final_eval: str = "exact", label: str = "", dis
     return summary
 
 
+def _cpu_model() -> str:
+    """The CPU's model name (Linux's /proc/cpuinfo), else the machine type."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.machine()
+
+
 def process_info() -> dict:
-    """Where a run executed: its process, host and (in a Ray worker) Ray node."""
-    info = {"pid": os.getpid(), "host": socket.gethostname()}
+    """Where and with what a run executed: its process, host, CPU, the Python, JAX, jaxlib,
+    NumPy, flax and optax versions and the JAX backend, and (in a Ray worker) its Ray node.
+    In the summary, not the config: a run resumed under a newer JAX is the same experiment."""
+    versions = {
+        name: importlib.metadata.version(name) for name in ("jax", "jaxlib", "numpy", "flax", "optax")
+    }
+    info = {
+        "pid": os.getpid(),
+        "host": socket.gethostname(),
+        "cpu": _cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "python": platform.python_version(),
+        "backend": jax.default_backend(),
+        **versions,
+    }
     ray = sys.modules.get("ray")
     if ray is not None and ray.is_initialized():
         context = ray.get_runtime_context()
