@@ -253,9 +253,18 @@ def test_one_table_per_folder_a_lock_and_corrupt_files(tmp_path):
     mismatch = sweep_main("--preset", str(dqn_only), "--out", str(out), *short)
     assert mismatch.returncode == 2 and "does not match this run's state" in mismatch.stderr
     assert "--restart-run DQN__barto-small__0.1" in mismatch.stderr and "Traceback" not in mismatch.stderr
-    (run / "checkpoint.pkl").write_bytes(b"garbage")
+    data = bytearray((run / "checkpoint.pkl").read_bytes())
+    middle = slice(len(data) // 2, len(data) // 2 + 64)
+    data[middle] = bytes(b ^ 0xFF for b in data[middle])  # 64 bytes changed inside the state
+    (run / "checkpoint.pkl").write_bytes(bytes(data))
     corrupt = sweep_main("--preset", str(dqn_only), "--out", str(out), *short)
-    assert corrupt.returncode == 2 and "checkpoint.pkl is corrupt" in corrupt.stderr
+    assert (
+        corrupt.returncode == 2
+        and "checkpoint.pkl is corrupt (its checksum does not match)" in corrupt.stderr
+    )
+    (run / "checkpoint.pkl").write_bytes(b"garbage")
+    foreign = sweep_main("--preset", str(dqn_only), "--out", str(out), *short)
+    assert foreign.returncode == 2 and "is no checkpoint of this version's format" in foreign.stderr
     restarted = sweep_main(
         "--preset", str(dqn_only), "--out", str(out), *short, "--restart-run", "DQN__barto-small__0.1"
     )

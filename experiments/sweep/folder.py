@@ -38,6 +38,8 @@ from agents import replay
 from dsmc.esr import CallResult, Checkpoint, RunConfig
 from experiments.sweep.errors import SweepError
 
+CHECKPOINT_MAGIC = b"dsmc-esr checkpoint\n"
+CHECKPOINT_VERSION = 1
 MAX_PART = 96  # characters of a folder name's agent or map part (file names stop at 255 bytes)
 
 
@@ -276,9 +278,11 @@ class RunFolder:
 
     # --- checkpoints ---------------------------------------------------------------------
     def save_checkpoint(self, ckpt: Checkpoint, marked: dict[int, int]) -> None:
-        atomic_write_bytes(
-            self.file("checkpoint.pkl"), pickle.dumps((to_host(ckpt), dict(marked)), protocol=5)
-        )
+        """The checkpoint behind a header: the format's name and version, and the SHA-256
+        of the payload, so that a file changed on disk is refused, not resumed."""
+        payload = pickle.dumps((to_host(ckpt), dict(marked)), protocol=5)
+        header = CHECKPOINT_MAGIC + f"{CHECKPOINT_VERSION} {hashlib.sha256(payload).hexdigest()}\n".encode()
+        atomic_write_bytes(self.file("checkpoint.pkl"), header + payload)
 
     def load_checkpoint(self, like_seeds) -> tuple[Checkpoint, dict[int, int]] | None:
         """The saved checkpoint, its seeds' loop state in the structure and shapes of
@@ -287,8 +291,22 @@ class RunFolder:
         path = self.file("checkpoint.pkl")
         if not path.exists():
             return None
+        data = path.read_bytes()
+        if not data.startswith(CHECKPOINT_MAGIC):
+            raise SweepError(
+                f"{path} is no checkpoint of this version's format (an older version's, or not one); "
+                f"{self.restart_hint}"
+            )
+        head, _, payload = data[len(CHECKPOINT_MAGIC) :].partition(b"\n")
+        version, _, digest = head.decode(errors="replace").partition(" ")
+        if version != str(CHECKPOINT_VERSION):
+            raise SweepError(
+                f"{path} is a version {version} checkpoint, this code reads {CHECKPOINT_VERSION}; {self.restart_hint}"
+            )
+        if hashlib.sha256(payload).hexdigest() != digest:
+            raise SweepError(f"{path} is corrupt (its checksum does not match); {self.restart_hint}")
         try:
-            ckpt, marked = pickle.loads(path.read_bytes())
+            ckpt, marked = pickle.loads(payload)
             if not isinstance(ckpt, Checkpoint):
                 raise ValueError("not a run checkpoint")
         except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, ImportError) as err:
