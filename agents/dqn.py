@@ -76,7 +76,7 @@ class DQNConfig:
 
 
 DQN_FIELDS = {
-    "lr": Number(0.0, 1.0, open_low=True),
+    "lr": Number(0.0, 1e12, open_low=True),  # 1e12 diverges at once: the divergence tests use it
     "batch_size": Number(1, 1 << 16, whole=True),
     "update_every": Number(1, 10_000, whole=True),
     "tau": Number(1e-6, 1.0),  # smaller vanishes in float32: the target would never move
