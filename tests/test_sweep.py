@@ -58,11 +58,11 @@ def test_collision_rule_is_a_run_option(tmp_path):
 def test_a_grid_that_cannot_fit_in_memory_is_refused_before_it_starts(tmp_path):
     preset = tmp_path / "huge.toml"
     text = TINY.read_text().replace("episodes = 400", "episodes = 100000").replace("capacity = 65536\n", "")
-    preset.write_text(text.replace("seeds = 2", "seeds = 4000"))
+    preset.write_text(text.replace("seeds = 2", "seeds = 1000"))
     result = sweep_main("--preset", str(preset), "--out", str(tmp_path / "o"))
     assert result.returncode == 2, result.stderr[-2000:]
     assert re.search(
-        r"error: run DQN__barto-small__0.1 needs [\d.]+ GiB of replay memory and records \(4000 seeds",
+        r"error: run DQN__barto-small__0.1 needs [\d.]+ GiB of replay memory and records \(1000 seeds",
         result.stderr,
     )
     assert not (tmp_path / "o" / "results.csv").exists() and not list((tmp_path / "o").glob("*/config.json"))
@@ -91,7 +91,7 @@ def test_malformed_preset_and_unknown_strategy(tmp_path):
     assert result.returncode == 2 and "malformed TOML" in result.stderr
     bad.write_text(TINY.read_text().replace('strategy = ["crash"]', 'strategy = ["teleport"]'))
     result = sweep_main("--preset", str(bad), "--out", str(tmp_path / "o"))
-    assert result.returncode == 2 and "strategy in" in result.stderr
+    assert result.returncode == 2 and "strategy must be one of" in result.stderr
 
 
 def test_out_holding_a_different_config_is_refused(tmp_path):
