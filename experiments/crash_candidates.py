@@ -1,6 +1,9 @@
 """Where the crash strategy's candidates fall, measured on a snapshot of a finished run:
 
-    python -m experiments.crash_candidates PRESET RUN_FOLDER EPISODE [--seed S]
+    python -m experiments.crash_candidates RUN_FOLDER EPISODE [--seed S]
+
+The run is the one the folder's ``config.json`` describes (a sweep's own run folder, with
+its call files).
 
 It plays ``--episodes`` episodes with the snapshot's epsilon-greedy policy from the
 training's start mixture (the start line with probability 1 - psi, else one of the pseudo
@@ -25,7 +28,7 @@ import numpy as np
 from dsmc.esr import Run, seed_policy, stored_policy
 from experiments.sweep.errors import SweepError
 from experiments.sweep.folder import RunFolder
-from experiments.sweep.presets import build_jobs, load_preset
+from experiments.sweep.presets import job_from_record
 from racetrack_jax import CRASHED, GOAL_REACHED
 from racetrack_jax.policy import act
 
@@ -79,21 +82,33 @@ def quantiles(values) -> str:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m experiments.crash_candidates", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    parser.add_argument("preset", help="the run's preset (its first agent is the run)")
-    parser.add_argument("folder", type=Path, help="the run's folder (with its call files)")
+    parser.add_argument("folder", type=Path, help="the run's folder (its config.json and call files)")
     parser.add_argument("episode", type=int, help="a snapshot at a U-stage: W + jU")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--episodes", type=int, default=20_000)
+    parser.add_argument("--episodes", type=int, default=20_000, help="episodes to play (1-1,000,000)")
     parser.add_argument("--psi", type=float, default=0.2, help="share of pseudo starts (default psi_min)")
     parser.add_argument("--epsilon", type=float, default=0.05, help="exploration (default: the final)")
     parser.add_argument("--n", type=int, default=5, help="Algorithm 9's n (default 5, A.1's)")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     try:
-        job = build_jobs(load_preset(args.preset))[0]
-        if not job.config.stage.restarts:
-            raise SweepError(f"{job.agent} (the preset's first agent) selects no pseudo initial states")
-        run = Run(job.config)
+        for name, value in (("--psi", args.psi), ("--epsilon", args.epsilon)):
+            if not 0.0 <= value <= 1.0:  # NaN fails too
+                raise SweepError(f"{name} must lie in [0, 1], got {value}")
+        if not 1 <= args.episodes <= 1_000_000 or args.n < 1:
+            raise SweepError(
+                f"--episodes must lie in 1..1,000,000 and --n be at least 1, got {args.episodes}, {args.n}"
+            )
+        if not (args.folder / "config.json").is_file():
+            raise SweepError(f"{args.folder} has no config.json: not a run folder")
         folder = RunFolder(args.folder.parent, args.folder.name)
+        job = job_from_record(folder.stored_config())
+        if not job.config.stage.restarts:
+            raise SweepError(f"{job.agent} (the run in {args.folder}) selects no pseudo initial states")
+        if not 0 <= args.seed < job.config.seeds:
+            raise SweepError(
+                f"--seed must lie in 0..{job.config.seeds - 1} (the run's seeds), got {args.seed}"
+            )
+        run = Run(job.config)
         policy, pseudo, budget = snapshot(run, folder, args.episode, args.seed)
     except SweepError as err:
         print(f"error: {err}", file=sys.stderr)

@@ -5,7 +5,7 @@ and the heatmaps (considered states, pseudo initial states).
 
 In four steps over a finished run's folder: ``read_curves`` (the learning curves and
 pseudo-state counts of its call files), ``score_snapshots``, ``describe_best`` and
-``results_row``; ``final_evaluation`` runs them and writes curves.npz and best.npz.
+``results_row``; ``final_evaluation`` runs them and writes curves.npz, best.npz and policy.npz.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ import numpy as np
 
 import dsmc
 from dsmc.esr import seed_policy, stored_policy
+from dsmc.heatmap import cell_map
 
 CURVE_NAMES = (
     "episode", "mean_return", "e_orig", "psi", "pseudo_share", "frontier_episode", "frontier_pseudo",
@@ -191,7 +192,7 @@ def final_evaluation(
 ) -> dict:  # fmt: skip
     """The best snapshot (primary metric; ties broken by initial GRP, then by global GRP)
     of the seeds that did not diverge, described; ``row`` is its results-table row.
-    Writes the run folder's curves and best-agent heatmaps."""
+    Writes the run folder's curves, best-agent heatmaps and the best snapshot's policy."""
     env, params, cfg = run.env, run.env_params, run.config
     healthy = [s for s in range(cfg.seeds) if s not in set(diverged_seeds)]
     if not healthy:
@@ -208,16 +209,15 @@ def final_evaluation(
             np.asarray(dsmc.optimal(env, params).grp_at(orig, jnp.zeros_like(orig))).mean()
         )
     height, width = env.track.shape
-    global_grp, global_ret = np.full(height * width, np.nan), np.full(height * width, np.nan)
-    flat = np.asarray(env.track.cell_index(jnp.asarray(env.track.free_cells)))
-    global_grp[flat], global_ret[flat] = g_grp, g_ret
+    free = env.track.free_cells  # one state per free cell, at rest
     considered = np.asarray(all_seeds.learner.considered)[best.seed]
     folder.write_best(
-        global_grp=global_grp.reshape(height, width),
-        global_return=global_ret.reshape(height, width),
+        global_grp=cell_map(env.track, free, g_grp),
+        global_return=cell_map(env.track, free, g_ret),
         considered=considered.reshape(height, width).astype(float),
         pseudo_count=pseudo_count[best.seed].reshape(height, width),
     )
+    folder.write_policy(best.policy, best.seed, best.episode)
     # the initial-GRP learning curve: the exact GRP from the original start states of every
     # snapshot, per seed (NaN for a diverged seed)
     episodes = sorted({r.episode for r in scores})

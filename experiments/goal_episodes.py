@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from experiments.sweep.errors import SweepError
-from experiments.sweep.folder import RunFolder, atomic_write_json
+from experiments.sweep.files import atomic_write_json
+from experiments.sweep.folder import RunFolder
 from experiments.sweep.presets import job_from_record
 from racetrack_jax import GOAL_REACHED, load_track
 

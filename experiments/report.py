@@ -2,193 +2,180 @@
 
     python -m experiments.report runs/
 
-Figures: best initial GRP per agent type against the baselines per map (thesis Figures
-6.1, 6.2); initial return and variance (6.12-6.15); global GRP / return, considered-states
-and pseudo heatmaps of the best agents (6.3-6.11); learning curves (returns, E(J_O), psi,
-share of pseudo starts).
+One section per map at a noise. Figures (drawn by ``experiments.figures``): best initial
+GRP per agent type against the baselines, each seed's best beside it (thesis Figures 6.1,
+6.2); initial return and variance (6.12-6.15); global GRP / return, considered-states and
+pseudo heatmaps of the best snapshot (6.3-6.11); learning curves with the seeds' spread.
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import sys
 from pathlib import Path
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from experiments.sweep.folder import RunFolder, atomic_write_bytes, read_table, run_slug  # noqa: E402
-from experiments.verdicts import seed_lines  # noqa: E402
-from racetrack_jax import load_track  # noqa: E402
-from racetrack_jax.render import draw_heatmap  # noqa: E402
-
-
-def _save(fig, folder: Path, name: str) -> str:
-    for suffix in (".png", ".pdf"):
-        tmp = folder / f".{name}.tmp{suffix}"
-        fig.savefig(tmp, dpi=130, bbox_inches="tight")
-        tmp.replace(folder / f"{name}{suffix}")
-    plt.close(fig)
-    return f"figures/{name}.png"
+from experiments import figures
+from experiments.sweep.errors import SweepError
+from experiments.sweep.files import atomic_write_bytes, read_table
+from experiments.sweep.folder import RunFolder, SweepFolder, run_slug
+from experiments.verdicts import seed_lines
+from racetrack_jax import load_track
 
 
 def _run_folder(out: Path, row: dict) -> RunFolder:
-    return RunFolder(out, run_slug(row["agent"], row["map"], float(row["noise"])))
+    return RunFolder(out, _slug(row))
 
 
-def _seed_bests(out: Path, row: dict, column: str) -> list[float]:
+def _slug(row: dict) -> str:
+    return run_slug(row["agent"], row["map"], float(row["noise"]))
+
+
+def section_of(row: dict) -> tuple[str, str]:
+    """The report's sections: a map at one noise (the thesis's are per map, at its noise)."""
+    return (row["map"], row.get("noise", ""))
+
+
+def _section_name(key: tuple[str, str]) -> str:
+    return f"{key[0]} (noise {key[1]})"
+
+
+def _sections(rows: list[dict]) -> list[tuple[str, str]]:
+    return list(dict.fromkeys(section_of(r) for r in rows))
+
+
+def _seed_bests(out: Path, row: dict, column: str) -> tuple[float, ...]:
     """Each seed's best snapshot by the run's primary metric, where ``column`` is it (the
-    summary's ``best_by_seed``); [] otherwise."""
+    summary's ``best_by_seed``); () otherwise."""
     primary = "initial_grp" if row.get("prop", "grp") == "grp" else "initial_return"
     summary = _run_folder(out, row).summary() if column == primary else None
-    return [float(v) for v in (summary or {}).get("best_by_seed", {}).values()]
+    return tuple(float(v) for v in (summary or {}).get("best_by_seed", {}).values())
 
 
-def _bars(out, rows, maps, column, title, folder, name):
-    """One bar per agent type (its best snapshot, the value printed on it), each seed's
-    best as a dot on it: the seeds are visible, not one bar alone."""
-    tallest = max(sum(r["map"] == m for r in rows) for m in maps)
-    fig, axes = plt.subplots(1, len(maps), figsize=(5.5 * len(maps), 1.6 + 0.32 * tallest), squeeze=False)
-    for ax, map_name in zip(axes[0], maps, strict=True):
-        sub = [r for r in rows if r["map"] == map_name]
-        values = [float(r[column]) for r in sub]
-        colours = ["#7f8c8d" if r["method"] == "none" else "#2980b9" for r in sub]
-        y = np.arange(len(sub))
-        ax.barh(y, values, color=colours, alpha=0.8)
-        for i, (row, value) in enumerate(zip(sub, values, strict=True)):
-            seeds = _seed_bests(out, row, column)
-            ax.plot(seeds, [i] * len(seeds), "o", color="black", markersize=3.5, zorder=3)
-            ax.annotate(f"{value:.3f}", (value, i), xytext=(3, 0), textcoords="offset points",
-                        va="center", fontsize="x-small")  # fmt: skip
-        ax.set_yticks(y, [r["agent"] for r in sub], fontsize="small")
-        if column.endswith("grp"):  # a probability: the whole [0, 1] scale, so that 1e-7 looks like 0
-            ax.set_xlim(0, 1.12)
-        ax.set_title(map_name)
-        ax.set_xlabel(column.replace("_", " ") + " (bar: best seed; dots: each seed's best)")
-        ax.invert_yaxis()
-    fig.suptitle(title)
-    fig.tight_layout()
-    return _save(fig, folder, name)
+def _bars(out: Path, rows: list[dict], column: str, title: str, folder: Path, name: str) -> str:
+    sections = [
+        (
+            _section_name(key),
+            [
+                figures.Bar(r["agent"], float(r[column]), _seed_bests(out, r, column), r["method"] == "none")
+                for r in rows
+                if section_of(r) == key
+            ],
+        )
+        for key in _sections(rows)
+    ]
+    fig = figures.bars(sections, column.replace("_", " "), title, probability=column.endswith("grp"))
+    return figures.save(fig, folder, name)
 
 
 def best_limit_rows(rows: list[dict]) -> list[dict]:
-    """Thesis Figures 6.x: per map and method (EIDP / EPRP, G / R, learner), one row per
-    strategy, the distance limit of the best initial GRP (initial return for R; Appendix
-    A.2's selection of the best-performing configuration); baselines (method none) and
-    methods without pseudo states kept as they are."""
+    """Thesis Figures 6.x: per section and method (EIDP / EPRP, G / R, learner), one row
+    per strategy, the distance limit of the best initial GRP (initial return for R;
+    Appendix A.2's selection of the best-performing configuration); baselines (method none)
+    and methods without pseudo states kept as they are."""
     metric = lambda r: float(r["initial_grp"] if r.get("prop", "grp") == "grp" else r["initial_return"])
     best: dict[tuple, dict] = {}
     for r in rows:
         if not r.get("strategy"):
-            best[(r["map"], r["agent"])] = r
+            best[(*section_of(r), r["agent"])] = r
             continue
-        key = (r["map"], r["learner"], r["method"], r["prop"], r["strategy"])
+        key = (*section_of(r), r["learner"], r["method"], r["prop"], r["strategy"])
         if key not in best or metric(r) > metric(best[key]):
             best[key] = r
-    picked = list(best.values())
     return [
         {**r, "agent": f"{r['method'].upper()}-{r['prop'][0].upper()} {r['strategy']} ({r['limit']})"}
         if r.get("strategy")
         else r
-        for r in picked
+        for r in best.values()
     ]
 
 
-def _curves(out: Path, rows, map_name, folder):
-    fig, grid = plt.subplots(3, 2, figsize=(13, 12))
-    axes = grid.ravel()  # a grid readable at page width
-    for row in rows:
-        if row["map"] != map_name:
-            continue
-        c = _run_folder(out, row).read_curves()
-        if c is not None:
-            episode = c["episode"]
-            axes[0].plot(episode, c["mean_return"].mean(-1), label=row["agent"])
-            if "e_orig" in c:
-                n = len(c["e_orig"])
-                axes[1].plot(episode[-n:], c["e_orig"].mean(-1), label=f"{row['agent']} E(J_O)")
-                axes[1].plot(episode[-n:], c["psi"].mean(-1), "--", label=f"{row['agent']} psi")
-            axes[2].plot(episode, c["pseudo_share"].mean(-1), label=row["agent"])
-            if "frontier_pseudo" in c:  # [stages, S, 3]: min, 10th percentile, median
-                line = axes[3].plot(
-                    c["frontier_episode"],
-                    np.nanmin(c["frontier_pseudo"][..., 0], -1),
-                    label=f"{row['agent']} min",
-                )
-                axes[3].plot(
-                    c["frontier_episode"],
-                    np.nanmedian(c["frontier_pseudo"][..., 2], -1),
-                    ":",
-                    color=line[0].get_color(),
-                    label=f"{row['agent']} median",
-                )
-            if "snapshot_initial_grp" in c:
-                grp = c["snapshot_initial_grp"]
-                line = axes[5].plot(c["snapshot_episode"], np.nanmean(grp, -1), label=f"{row['agent']} mean")
-                axes[5].plot(
-                    c["snapshot_episode"],
-                    np.nanmax(grp, -1),
-                    ":",
-                    color=line[0].get_color(),
-                    label=f"{row['agent']} best seed",
-                )
-            if "loss" in c:
-                line = axes[4].semilogy(c["call_episode"], c["loss"].mean(-1), label=f"{row['agent']} loss")
-                axes[4].semilogy(
-                    c["call_episode"],
-                    c["q_abs_max"].max(-1),
-                    "--",
-                    color=line[0].get_color(),
-                    label=f"{row['agent']} max |Q|",
-                )
-    titles = (
-        "mean discounted return per block",
-        "evaluations and psi",
-        "share of pseudo starts",
-        "pseudo states' goal distance",
-        "mean loss and max |Q| per call",
-        "exact initial GRP of the snapshots",
-    )
-    for ax, title in zip(axes, titles, strict=True):
-        ax.set_title(title)
-        ax.set_xlabel("episode")
-    axes[3].set_ylabel("path distance to the goal (cells)")
-    for ax in axes[:2].tolist() + axes[3:].tolist():
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize="x-small")
-    fig.tight_layout()
-    return _save(fig, folder, f"curves_{map_name}")
+def _several_limits(rows: list[dict]) -> bool:
+    """Whether any strategy ran with more than one distance limit (else the best-limit
+    figure would repeat the figure of every agent type)."""
+    limits: dict[tuple, set] = {}
+    for r in rows:
+        if r.get("strategy"):
+            key = (*section_of(r), r["learner"], r["method"], r["prop"], r["strategy"])
+            limits.setdefault(key, set()).add(r["limit"])
+    return any(len(v) > 1 for v in limits.values())
 
 
-def _heatmaps(out: Path, row, folder: Path) -> list[str]:
+def curve_panels(runs: list[tuple[str, dict]]) -> list[figures.Panel]:
+    """The learning curves of the runs (label, curves.npz) as panels, each seed a column."""
+    panels = {
+        "return": figures.Panel("mean discounted return per block (mean over seeds, seeds' range shaded)"),
+        "eval": figures.Panel("E(J_O) (solid) and psi (dashed) per U-stage"),
+        "pseudo": figures.Panel("share of pseudo starts per block"),
+        "frontier": figures.Panel(
+            "pseudo states' goal distance: min (solid), median (dashed)", ylabel="path distance (cells)"
+        ),
+        "loss": figures.Panel("mean loss (solid) and max |Q| (dashed) per call", log=True),
+        "grp": figures.Panel("exact initial GRP of the snapshots", ylabel="initial GRP"),
+    }
+    for label, c in runs:
+        panels["return"].series.append(figures.Series(label, c["episode"], c["mean_return"]))
+        panels["pseudo"].series.append(figures.Series(label, c["episode"], c["pseudo_share"]))
+        if "e_orig" in c:
+            x = c["episode"][-len(c["e_orig"]) :]
+            panels["eval"].series += [
+                figures.Series(label, x, c["e_orig"]),
+                figures.Series(f"{label} | psi", x, c["psi"], dashed=True),
+            ]
+        if "frontier_pseudo" in c:  # [stages, S, 3]: min, 10th percentile, median
+            x, f = c["frontier_episode"], c["frontier_pseudo"]
+            panels["frontier"].series += [
+                figures.Series(label, x, f[..., 0]),
+                figures.Series(f"{label} | median", x, f[..., 2], dashed=True),
+            ]
+        if "loss" in c:
+            panels["loss"].series += [
+                figures.Series(label, c["call_episode"], c["loss"]),
+                figures.Series(f"{label} | max |Q|", c["call_episode"], c["q_abs_max"], dashed=True),
+            ]
+        if "snapshot_initial_grp" in c:
+            panels["grp"].series.append(
+                figures.Series(label, c["snapshot_episode"], c["snapshot_initial_grp"])
+            )
+    return [p for p in panels.values() if p.series]
+
+
+def _curves(out: Path, rows: list[dict], key: tuple[str, str], folder: Path) -> str | None:
+    runs = [
+        (r["agent"], c) for r in rows if section_of(r) == key and (c := _run_folder(out, r).read_curves())
+    ]
+    if not runs:
+        return None
+    fig = figures.curves(curve_panels(runs), f"learning curves, {_section_name(key)}")
+    return figures.save(fig, folder, f"curves_{key[0]}_{key[1]}".replace("/", "_"))
+
+
+def _heatmaps(out: Path, row: dict, folder: Path) -> list[str]:
     track = load_track(row["map"])
     maps = _run_folder(out, row).read_best()
     if maps is None:
         raise ReportError(
             f"{_run_folder(out, row).path} has no best.npz: its final evaluation did not finish"
         )
+    seed = f"seed {row.get('best_seed', '?')}"
+    snapshot = f"{seed}, its snapshot at episode {row.get('best_episode', '?')}"
     names = []
-    base = f"{row['agent']}_{Path(row['map']).stem}".replace(" ", "_").replace("=", "")
-    for key, title, label in (
-        ("global_grp", "global GRP", "GRP"),
-        ("global_return", "global return", "return"),
-        ("considered", "considered states", "count"),
-        ("pseudo_count", "pseudo initial states", "count"),
+    for key, title, label, log, which in (
+        ("global_grp", "global GRP", "GRP", False, snapshot),
+        ("global_return", "global return", "return", False, snapshot),
+        ("considered", "considered states", "count (log scale)", True, f"{seed}, its whole run"),
+        ("pseudo_count", "pseudo initial states", "count (log scale)", True, f"{seed}, its whole run"),
     ):
         values = maps[key]
         if key == "pseudo_count" and not np.nansum(values):
             continue
-        fig, ax = plt.subplots(figsize=(max(4, track.shape[1] / 4), max(3, track.shape[0] / 4)))
-        vmin, vmax = (0, 1) if key == "global_grp" else (None, None)
-        draw_heatmap(
-            track, values, ax=ax, title=f"{row['agent']}: {title}", label=label, vmin=vmin, vmax=vmax
-        )
-        names.append(_save(fig, folder, f"heat_{key}_{base}"))
+        fig = figures.heatmap(
+            track, values, f"{row['agent']}, {_section_name(section_of(row))}: {title}\n{which}", label,
+            log=log, unit_range=key == "global_grp",
+        )  # fmt: skip
+        names.append(figures.save(fig, folder, f"heat_{key}_{_slug(row)}"))
     return names
 
 
@@ -208,28 +195,35 @@ REQUIRED = (
 )
 
 
-def read_rows(table: Path) -> list[dict]:
-    """The results table, checked: a header with the columns the report draws, numbers
-    where numbers belong, and at least one row."""
-    if not table.exists():
-        raise ReportError(f"{table} does not exist: run the sweep first")
+def read_rows(out: Path) -> list[dict]:
+    """The results table of ``out``, made anew from its run folders' summaries (the record
+    of each run; ``results.csv`` is written from them, so a stale, truncated or hand-edited
+    table is never what the report reads), checked: the columns the report draws, numbers
+    where numbers belong, and at least one run."""
+    if not out.is_dir():
+        raise ReportError(f"{out} is no results folder: run the sweep first")
+    folder = SweepFolder(out)
     try:
-        rows = read_table(table)
-    except (OSError, UnicodeDecodeError, csv.Error) as err:
-        raise ReportError(f"{table} cannot be read: {err}") from None
+        grid = folder.read_grid() or {}
+        rows = folder.rows(list(grid.get("jobs", {})))
+    except SweepError as err:
+        raise ReportError(str(err)) from None
     if not rows:
-        raise ReportError(f"{table} holds no runs")
-    missing = [c for c in REQUIRED if c not in rows[0]]
-    if missing:
-        raise ReportError(
-            f"{table} lacks the columns {', '.join(missing)} (edited by hand?); rerun the sweep to rewrite it"
-        )
-    for n, row in enumerate(rows, start=2):
+        raise ReportError(f"{out} holds no finished runs (no */summary.json): run the sweep first")
+    for row in rows:
+        missing = [c for c in REQUIRED if c not in row]
+        if missing:
+            raise ReportError(f"the summary of {row.get('agent', '?')} in {out} lacks {', '.join(missing)}")
+    folder.write_table(rows)
+    rows = read_table(folder.table)  # the table's text form, as every reader of results.csv sees it
+    for row in rows:
         for column in REQUIRED[3:]:
             try:
                 float(row[column])
             except (TypeError, ValueError):
-                raise ReportError(f"{table}:{n}: {column} = {row[column]!r} is not a number") from None
+                raise ReportError(
+                    f"{row['agent']} on {row['map']}: {column} = {row[column]!r} is not a number"
+                ) from None
     return rows
 
 
@@ -278,43 +272,25 @@ def selection_bias_lines(out: Path, rows: list[dict]) -> list[str]:
 
 
 def reading_order(rows: list[dict]) -> list[dict]:
-    """The rows per map (maps in the order they first appear), the baselines (method
-    ``none``) first, then the agent types by name: a folder that gathered runs of several
-    sweeps (``experiments.sweep.collect``) lists them in the order they came."""
-    maps = list(dict.fromkeys(r["map"] for r in rows))
-    return sorted(rows, key=lambda r: (maps.index(r["map"]), r["method"] != "none", r["agent"]))
+    """The rows per section (a map at a noise, in the order they first appear), the
+    baselines (method ``none``) first, then the agent types by name: a folder that gathered
+    runs of several sweeps (``experiments.sweep.collect``) lists them in the order they came."""
+    sections = _sections(rows)
+    return sorted(rows, key=lambda r: (sections.index(section_of(r)), r["method"] != "none", r["agent"]))
 
 
-def build_report(out: Path) -> Path:
-    """Draw every figure of the results folder ``out`` and write ``out/report.md``."""
-    out = Path(out)
-    table = out / "results.csv"
-    rows = reading_order(read_rows(table))
-    folder = out / "figures"
-    folder.mkdir(parents=True, exist_ok=True)
-    maps = list(dict.fromkeys(r["map"] for r in rows))
-    lines = ["# DSMC ESR sweep report", "", f"Results: `{table}` ({len(rows)} runs).", ""]
-    columns = [
-        "agent",
-        "map",
-        "initial_grp",
-        "initial_grp_of_optimal",
-        "initial_return",
-        "initial_var",
-        "global_grp",
-        "global_return",
-        "best_seed",
-        "best_episode",
-        "diverged_seeds",
-    ]
-    lines += ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+TABLE = (
+    "agent", "map", "noise", "initial_grp", "initial_grp_of_optimal", "initial_return", "initial_var",
+    "global_grp", "global_return", "best_seed", "best_episode", "diverged_seeds",
+)  # fmt: skip
+TEXT_COLUMNS = ("agent", "map", "noise", "best_seed", "best_episode", "diverged_seeds")
+
+
+def table_lines(rows: list[dict]) -> list[str]:
+    """The results table in Markdown, numbers to 3 places."""
+    lines = ["| " + " | ".join(TABLE) + " |", "|" + "---|" * len(TABLE)]
     for r in rows:
-        cells = [
-            r.get(c, "")
-            if c in ("agent", "map", "best_seed", "best_episode", "diverged_seeds")
-            else f"{float(r.get(c, 'nan')):.3f}"
-            for c in columns
-        ]
+        cells = [r.get(c, "") if c in TEXT_COLUMNS else f"{float(r.get(c) or 'nan'):.3f}" for c in TABLE]
         lines.append("| " + " | ".join(cells) + " |")
     if any(r.get("tied_snapshots", "1") not in ("", "1") for r in rows):
         lines += [
@@ -322,38 +298,39 @@ def build_report(out: Path) -> Path:
             "Where several snapshots tie in the primary metric (all at initial GRP 0, say), the one "
             "with the best global GRP is described.",
         ]
-    best_rows = best_limit_rows(rows)
-    lines += [
-        "",
-        "## Initial GRP of the best agents",
-        "",
-        "Per strategy, the distance limit with the best initial GRP (thesis Figures 6.x):",
-        "",
-        f"![best limits]({_bars(out, best_rows, maps, 'initial_grp', 'initial GRP, best limit per strategy', folder, 'initial_grp_best_limit')})",
-        "",
-        "Every agent type:",
-        "",
-        f"![initial GRP]({_bars(out, rows, maps, 'initial_grp', 'initial GRP (best snapshot)', folder, 'initial_grp')})",
-        "",
-    ]
-    lines += [
-        f"![initial return]({_bars(out, rows, maps, 'initial_return', 'initial return', folder, 'initial_return')})",
-        "",
-    ]
-    lines += [
-        f"![initial variance]({_bars(out, rows, maps, 'initial_var', 'initial return variance', folder, 'initial_var')})",
-        "",
-    ]
+    return lines
+
+
+def build_report(out: Path) -> Path:
+    """Draw every figure of the results folder ``out`` and write ``out/report.md``."""
+    out = Path(out)
+    rows = reading_order(read_rows(out))
+    folder = out / "figures"
+    folder.mkdir(parents=True, exist_ok=True)
+    lines = ["# DSMC ESR sweep report", "", f"Results: `{out / 'results.csv'}` ({len(rows)} runs).", ""]
+    lines += table_lines(rows)
+    lines += ["", "## Initial GRP of the best agents", ""]
+    if _several_limits(rows):
+        best = _bars(out, best_limit_rows(rows), "initial_grp", "initial GRP, best limit per strategy", folder,
+                     "initial_grp_best_limit")  # fmt: skip
+        lines += ["Per strategy, the distance limit with the best initial GRP (thesis Figures 6.x):", "",
+                  f"![best limits]({best})", "", "Every agent type:", ""]  # fmt: skip
+    for column, title in (
+        ("initial_grp", "initial GRP (best snapshot)"),
+        ("initial_return", "initial return (the best snapshot's)"),
+        ("initial_var", "initial return variance (the best snapshot's)"),
+    ):
+        lines += [f"![{title}]({_bars(out, rows, column, title, folder, column)})", ""]
     lines += seed_lines(out, rows)
     lines += selection_bias_lines(out, rows)
     lines += ["## Learning curves", ""]
-    for map_name in maps:
-        lines += [f"![curves {map_name}]({_curves(out, rows, map_name, folder)})", ""]
+    for key in _sections(rows):
+        if (path := _curves(out, rows, key, folder)) is not None:
+            lines += [f"![curves {_section_name(key)}]({path})", ""]
     lines += ["## Heatmaps of the best agents", ""]
     for r in rows:
-        lines += (
-            [f"### {r['agent']} on {r['map']}", ""] + [f"![]({p})" for p in _heatmaps(out, r, folder)] + [""]
-        )
+        heat = [f"![]({p})" for p in _heatmaps(out, r, folder)]
+        lines += [f"### {r['agent']} on {_section_name(section_of(r))}", "", *heat, ""]
     path = out / "report.md"
     atomic_write_bytes(path, "\n".join(lines).encode())
     return path
@@ -363,7 +340,12 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m experiments.report", description=__doc__.split("\n\n")[0]
     )
-    parser.add_argument("out", type=Path, metavar="DIR", help="a sweep's results folder (with results.csv)")
+    parser.add_argument(
+        "out",
+        type=Path,
+        metavar="DIR",
+        help="a sweep's results folder (its run folders' summaries; results.csv is written anew from them)",
+    )
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     try:
         print(build_report(args.out))

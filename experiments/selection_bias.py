@@ -34,7 +34,8 @@ import numpy as np
 import dsmc
 from dsmc.esr import Run, seed_policy, stored_policy
 from experiments.sweep.errors import SweepError
-from experiments.sweep.folder import RunFolder, atomic_write_json
+from experiments.sweep.files import atomic_write_json
+from experiments.sweep.folder import RunFolder
 from experiments.sweep.presets import job_from_record
 
 

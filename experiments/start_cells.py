@@ -20,7 +20,8 @@ import numpy as np
 
 import dsmc
 from experiments.sweep.errors import SweepError
-from experiments.sweep.folder import SweepFolder, atomic_write_json
+from experiments.sweep.files import atomic_write_json
+from experiments.sweep.folder import SweepFolder
 from experiments.sweep.presets import job_from_record
 from racetrack_jax import Racetrack, load_track
 

@@ -98,9 +98,7 @@ class Choice:
     options: tuple[str, ...]
     optional: bool = False
 
-    def check(self, name: str, value) -> None:
-        if value is None and self.optional:
-            return
+    def check(self, name: str, value) -> None:  # None where optional: skipped by check_fields
         if not isinstance(value, str) or value not in self.options:
             raise ValueError(f"{name} must be one of {self.options}, got {value!r}")
 

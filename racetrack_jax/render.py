@@ -50,10 +50,19 @@ def draw_trajectories(track: Track, trajectories: Sequence[np.ndarray], ax=None,
 
 
 def draw_heatmap(
-    track: Track, values: np.ndarray, ax=None, title=None, cmap="viridis", vmin=None, vmax=None, label=None
+    track: Track,
+    values: np.ndarray,
+    ax=None,
+    title=None,
+    cmap="viridis",
+    vmin=None,
+    vmax=None,
+    label=None,
+    log=False,
 ):
     """Per-cell ``values`` (float[H, W], NaN where undefined) over the track, with walls,
-    start and goal cells drawn and a colour bar."""
+    start and goal cells drawn and a colour bar; with ``log`` a logarithmic colour scale
+    over the positive values (zeros and below drawn as undefined)."""
     ax = _axes(track, ax)
     values = np.asarray(values, dtype=float)
     if values.shape != track.shape:
@@ -66,7 +75,15 @@ def draw_heatmap(
     ax.imshow(background, interpolation="nearest")
     drivable = (track.grid == FREE) | (track.grid == START)
     shown = np.where(drivable, values, np.nan)
-    image = ax.imshow(shown, interpolation="nearest", cmap=cmap, vmin=vmin, vmax=vmax)
+    norm = None
+    if log:
+        shown = np.where(shown > 0, shown, np.nan)
+        positive = shown[np.isfinite(shown)]
+        if positive.size:
+            low, high = float(positive.min()), float(positive.max())
+            norm = matplotlib.colors.LogNorm(vmin=low, vmax=max(high, low * 10))
+        vmin = vmax = None
+    image = ax.imshow(shown, interpolation="nearest", cmap=cmap, vmin=vmin, vmax=vmax, norm=norm)
     size = max(4.0, 400.0 / max(track.shape))
     rows, cols = np.nonzero(track.grid == GOAL)
     ax.scatter(cols, rows, marker="x", s=size, c="black", linewidths=0.7, label="goal")

@@ -26,8 +26,9 @@ def pytest_xdist_auto_num_workers(config):
     sets it); xdist itself asks psutil, which counts the machine's cores."""
     if os.environ.get("PYTEST_XDIST_AUTO_NUM_WORKERS"):
         return None  # xdist's own variable decides
-    affinity = getattr(os, "sched_getaffinity", None)
-    return len(affinity(0)) if affinity is not None else None
+    from experiments.sweep.executors import usable_cores  # the sweep's own count of them
+
+    return usable_cores()
 
 
 def pytest_sessionfinish(session, exitstatus):

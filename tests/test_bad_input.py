@@ -135,7 +135,7 @@ def test_sweep_command_line_errors_are_one_line(tmp_path):
 def test_report_and_bench_explain_themselves(tmp_path):
     from experiments import report
     from experiments.bench.__main__ import main as bench_main
-    from experiments.sweep.folder import write_table
+    from experiments.sweep.files import atomic_write_json, write_table
 
     code, _ = _cli(report.main, "--help")
     assert code == 0
@@ -146,26 +146,45 @@ def test_report_and_bench_explain_themselves(tmp_path):
     }  # fmt: skip
     write_table(tmp_path / "results.csv", [row])  # a table without its run folders
     code, err = _cli(report.main, str(tmp_path))
+    assert code == 2 and "holds no finished runs (no */summary.json)" in err
+    atomic_write_json(
+        tmp_path / "DQN__barto-small__0.1" / "summary.json", {"row": {**row, "global_grp": "x"}}
+    )
+    code, err = _cli(report.main, str(tmp_path))
+    assert code == 2 and "DQN on barto-small: global_grp = 'x' is not a number" in err
+    atomic_write_json(tmp_path / "DQN__barto-small__0.1" / "summary.json", {"row": row})
+    code, err = _cli(report.main, str(tmp_path))
     assert code == 2 and "has no best.npz" in err
+    code, err = _cli(report.main, str(tmp_path / "nowhere"))
+    assert code == 2 and "is no results folder" in err
     for bad, message in (("nope", "unknown map 'nope'"), (str(tmp_path / "x.track"), "no such track file")):
         code, err = _cli(bench_main, "env", "--map", bad)
         assert code == 2 and message in err
 
 
-def test_crash_candidates_refuses_a_folder_without_the_snapshot(tmp_path, capsys):
+def test_crash_candidates_reads_the_run_its_folder_holds_and_refuses_bad_input(tmp_path, capsys):
     from experiments import crash_candidates
+    from experiments.sweep.files import atomic_write_json
+    from experiments.sweep.presets import build_jobs, job_record, load_preset
 
-    plain = Path(__file__).parent / "data" / "tiny.toml"  # DQN first
-    assert crash_candidates.main([str(plain), str(tmp_path / "run"), "300"]) == 2
-    assert "DQN (the preset's first agent) selects no pseudo initial states" in capsys.readouterr().err
-    tiny = tmp_path / "crash.toml"
-    text = plain.read_text()
-    tiny.write_text(text[: text.index("[[agents]]")] + text[text.index('[[agents]]\nname = "EIDP') :])
-    (tmp_path / "run").mkdir()
-    assert crash_candidates.main([str(tiny), str(tmp_path / "run"), "300"]) == 2
-    assert "holds no call file of episode 300" in capsys.readouterr().err
-    assert crash_candidates.main([str(tiny), str(tmp_path / "run"), "250"]) == 2
-    assert "no snapshot at episode 250" in capsys.readouterr().err
+    jobs = build_jobs(load_preset(str(Path(__file__).parent / "data" / "tiny.toml")))  # DQN, EIDP-G
+    run = tmp_path / "run"
+    assert crash_candidates.main([str(run), "300"]) == 2
+    assert "has no config.json: not a run folder" in capsys.readouterr().err
+    atomic_write_json(run / "config.json", job_record(jobs[0]))
+    assert crash_candidates.main([str(run), "300"]) == 2
+    assert "DQN (the run in" in capsys.readouterr().err
+    atomic_write_json(run / "config.json", job_record(jobs[1]))
+    for args, message in (
+        (["300"], "holds no call file of episode 300"),
+        (["250"], "no snapshot at episode 250"),
+        (["300", "--epsilon", "nan"], "--epsilon must lie in [0, 1], got nan"),
+        (["300", "--psi", "1.5"], "--psi must lie in [0, 1]"),
+        (["300", "--seed", "2"], "--seed must lie in 0..1"),
+        (["300", "--episodes", "0"], "--episodes must lie in 1..1,000,000"),
+    ):
+        assert crash_candidates.main([str(run), *args]) == 2
+        assert message in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("bad", [-1, 9, -9])

@@ -36,3 +36,51 @@ def test_no_module_is_much_over_400_lines():
             if n > 450:
                 long.append(f"{path.relative_to(ROOT)}: {n} lines")
     assert not long, long
+
+
+def _module_name(path: Path) -> str:
+    parts = path.relative_to(ROOT).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _top_level_imports(path: Path, modules: set[str]) -> set[str]:
+    """The project modules a module imports at its top level (not in function bodies;
+    ``if TYPE_CHECKING:`` blocks included); ``from a import b`` names the module ``a.b``
+    where that is one, else ``a``."""
+    found = set()
+
+    def visit(statements):
+        for node in statements:
+            if isinstance(node, ast.Import):
+                found.update(alias.name for alias in node.names if alias.name in modules)
+            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                for alias in node.names:
+                    inner = f"{node.module}.{alias.name}"
+                    found.add(inner if inner in modules else node.module)
+            elif isinstance(node, ast.If):  # TYPE_CHECKING blocks too: a circle of types is one
+                visit(node.body + node.orelse)
+            elif isinstance(node, ast.Try):
+                visit(node.body + node.orelse + node.finalbody)
+
+    visit(ast.parse(path.read_text()).body)
+    return found & modules
+
+
+def test_no_module_imports_itself_round_a_circle():
+    paths = {_module_name(p): p for folder in FOLDERS for p in (ROOT / folder).rglob("*.py")}
+    graph = {name: _top_level_imports(path, set(paths)) - {name} for name, path in paths.items()}
+    circles, done = [], set()
+
+    def walk(name, trail):
+        if name in trail:
+            circles.append(" -> ".join(trail[trail.index(name) :] + [name]))
+            return
+        if name in done:
+            return
+        for nxt in sorted(graph[name]):
+            walk(nxt, trail + [name])
+        done.add(name)
+
+    for name in sorted(graph):
+        walk(name, [])
+    assert not circles, circles

@@ -18,3 +18,21 @@ def test_the_report_lists_runs_per_map_baselines_first():
         ("hansen-bigger", "DQNPR"),
         ("hansen-bigger", "EPRP-G value max"),
     ]
+
+
+def test_curves_smooth_to_their_own_length_and_draw_the_seeds_spread():
+    import numpy as np
+
+    from experiments import figures
+
+    assert figures.smooth(np.ones((1, 3))).shape == (1, 3)
+    for n in (2, 4, 5, 11):  # shorter, as long as and longer than the window
+        y = np.arange(n * 3, dtype=float).reshape(n, 3)
+        y[0, 1] = np.nan
+        smoothed = figures.smooth(y)
+        assert smoothed.shape == y.shape
+        assert np.isfinite(smoothed).all()  # a NaN is left out of its window, not spread
+    np.testing.assert_allclose(figures.smooth(np.array([0.0, 3.0, 6.0, 9.0, 12.0]), 3), [1.5, 3, 6, 9, 10.5])
+    series = figures.Series("run", np.arange(4), np.ones((4, 2)))
+    fig = figures.curves([figures.Panel("p", [series])], "t")
+    assert len(fig.axes[0].collections) == 1  # the seeds' range, shaded

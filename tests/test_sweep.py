@@ -9,7 +9,7 @@ from sweep_helpers import TINY, sweep_main
 from dsmc.esr import Run
 from experiments.sweep.budget import space_memory
 from experiments.sweep.errors import SweepError
-from experiments.sweep.folder import atomic_write_json
+from experiments.sweep.files import atomic_write_json
 from experiments.sweep.presets import build_jobs, load_preset
 
 
@@ -203,7 +203,7 @@ def test_every_method_is_judged_on_the_same_snapshots():
 
 
 def test_config_changes_name_each_setting_and_ignore_what_a_run_does_not_read():
-    from experiments.sweep.folder import config_changes
+    from experiments.sweep.files import config_changes
     from experiments.sweep.presets import job_record
 
     dqn, eidp = build_jobs(load_preset(str(TINY)))[:2]

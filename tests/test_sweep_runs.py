@@ -90,16 +90,8 @@ def test_ray_executor_on_a_local_cluster(tmp_path):
             assert process["ray_node"] and process["ray_worker"] and process["pid"] != os.getpid()
         again = sweep_process(*on_ray)
         assert again.returncode == 0 and csv_rows(out / "results.csv") == rows  # finished runs are skipped
-        # --jobs 2 (each run in its own local process) gives the same results and layout; the
-        # SIGKILL test compares --jobs 2 with --jobs 1
-        jobs = sweep_process(
-            "--preset", str(TINY), "--out", str(tmp_path / "jobs"), *on_ray[-3:], "--jobs", "2"
-        )
-        assert jobs.returncode == 0 and csv_rows(tmp_path / "jobs" / "results.csv") == rows
-        pids = {
-            json.loads(p.read_text())["process"]["pid"] for p in (tmp_path / "jobs").glob("*/summary.json")
-        }
-        assert len(pids) == 2  # each run in its own process
+        # (--jobs 2, runs in local worker processes: the SIGKILL test kills one, resumes it, and
+        # gets --jobs 1's table)
     finally:
         ray.shutdown()
 
@@ -270,13 +262,12 @@ def test_one_table_per_folder_a_lock_and_corrupt_files(tmp_path):
     )
     assert restarted.returncode == 0, restarted.stderr[-2000:]
     assert [r["agent"] for r in csv_rows(out / "results.csv")] == ["DQN", "EIDP-G crash single"]
-    # the report refuses a hand-edited table with a line
-    (out / "results.csv").write_text("agent,map\nDQN,barto-small\n")
+    # the report reads the runs' summaries: a truncated table is written anew, not read
+    table = (out / "results.csv").read_text()
+    (out / "results.csv").write_text(table[: len(table) - 7])  # cut mid-number
     report = sweep_main(str(out), command=report_main)
-    assert report.returncode == 2 and "lacks the columns method, initial_grp" in report.stderr
-    (out / "results.csv").write_text("")
-    report = sweep_main(str(out), command=report_main)
-    assert report.returncode == 2 and "holds no runs" in report.stderr
+    assert report.returncode == 0, report.stderr[-2000:]
+    assert (out / "results.csv").read_text() == table
 
 
 def test_missing_call_files_are_found_at_resume(tmp_path, finished_tiny_run):
@@ -349,3 +340,42 @@ def test_collect_gathers_finished_runs_small_files_and_their_table(tmp_path):
     assert by_agent(csv_rows(tmp_path / "kept" / "results.csv")) == by_agent(csv_rows(source / "results.csv"))
     with pytest.raises(SweepError, match="no such results folder"):
         collect([tmp_path / "absent"], tmp_path / "kept")
+
+
+def test_collect_refuses_clashing_runs_and_keeps_no_stale_file(tmp_path, finished_tiny_run):
+    from experiments.sweep.collect import collect
+
+    slug = finished_tiny_run.job.slug
+    for name in ("a", "b"):
+        shutil.copytree(finished_tiny_run.folder, tmp_path / name / slug)
+    with pytest.raises(SweepError, match=rf"are both the run {slug}: collect one of them"):
+        collect([tmp_path / "a", tmp_path / "b"], tmp_path / "kept")
+    assert not (tmp_path / "kept" / slug).exists()  # nothing half-copied
+    collect([tmp_path / "a"], tmp_path / "kept")
+    assert (tmp_path / "kept" / slug / "best.npz").exists()
+    (tmp_path / "b" / slug / "best.npz").unlink()  # the same run, kept without its heatmaps
+    collect([tmp_path / "b"], tmp_path / "kept")
+    assert not (tmp_path / "kept" / slug / "best.npz").exists()  # never one run's beside another's
+    config = json.loads((tmp_path / "b" / slug / "config.json").read_text())
+    config["dqn"]["lr"] = 0.5
+    (tmp_path / "b" / slug / "config.json").write_text(json.dumps(config))
+    with pytest.raises(SweepError, match=r"holds the run .* of another configuration \(dqn.lr"):
+        collect([tmp_path / "b"], tmp_path / "kept")
+
+
+def test_a_run_is_adopted_only_where_its_configuration_matches(tmp_path, finished_tiny_run):
+    job = finished_tiny_run.job
+    changed = dataclasses.replace(
+        job, config=dataclasses.replace(job.config, dqn=dataclasses.replace(job.config.dqn, lr=0.5))
+    )
+    out = tmp_path / "out"
+    shutil.copytree(finished_tiny_run.folder, out / job.slug)  # a finished run copied in
+    assert run_job(job, out)["row"] == finished_tiny_run.summary["row"]  # its own config: adopted
+    with pytest.raises(SweepError, match=r"holds a finished run of a different configuration \(dqn.lr"):
+        run_job(changed, out)
+    (out / job.slug / "summary.json").unlink()  # unfinished: its call files remain
+    with pytest.raises(SweepError, match=r"holds a run of a different configuration \(dqn.lr"):
+        run_job(changed, out)
+    (out / job.slug / "config.json").unlink()  # files nobody can show to be of this config
+    with pytest.raises(SweepError, match=r"holds a run's files but no config.json"):
+        run_job(changed, out)

@@ -1,22 +1,14 @@
 """DSMC evaluation stages with restart (thesis chapters 4-5) on top of ``agents``: the
 stage rules and evaluation engine (``stages``), pseudo initial states (``pseudo``), the
 run's configuration (``config``), the ESR state and its stage hooks (``hooks``), the run
-driver with ``train`` (``driver``) and its divergence policy (``divergence``)."""
+driver (``driver``), whole runs as functions (``whole_run``) and the divergence policy
+(``divergence``)."""
 
 from dsmc.esr.config import RunConfig, records_memory, replay_memory
 from dsmc.esr.divergence import DivergenceError, diverged, watch_divergence
-from dsmc.esr.driver import (
-    Call,
-    CallResult,
-    Checkpoint,
-    Run,
-    RunState,
-    seed_policy,
-    start_grp_curves,
-    stored_policy,
-    train,
-)
+from dsmc.esr.driver import Call, CallResult, Checkpoint, Run, RunState
 from dsmc.esr.stages import StageConfig
+from dsmc.esr.whole_run import seed_policy, start_grp_curves, stored_policy, train
 
 __all__ = [
     "Call",

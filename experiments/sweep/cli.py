@@ -14,7 +14,8 @@ from experiments.report import ReportError, build_report
 from experiments.sweep.budget import check_memory, estimate, print_estimate, sharing_factor, space_memory
 from experiments.sweep.errors import SweepError
 from experiments.sweep.executors import LocalExecutor, RayExecutor, default_jobs
-from experiments.sweep.folder import FolderLock, SweepFolder, config_changes
+from experiments.sweep.files import config_changes
+from experiments.sweep.folder import FolderLock, SweepFolder
 from experiments.sweep.presets import Job, build_jobs, job_record, load_preset, preset_names
 from experiments.sweep.runner import run_job
 

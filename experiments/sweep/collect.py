@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 
 from experiments.sweep.errors import SweepError
+from experiments.sweep.files import config_changes
 from experiments.sweep.folder import RunFolder, SweepFolder, run_slug
 
 
@@ -25,23 +26,38 @@ def collect(sources: list[Path], into: Path) -> list[str]:
     target = SweepFolder(into)
     into.mkdir(parents=True, exist_ok=True)
     grid = target.read_grid() or {"preset": "collected", "jobs": {}}
-    copied = []
+    runs: dict[str, RunFolder] = {}  # every run to copy, checked before any file is written
     for source in sources:
         if not source.is_dir():
             raise SweepError(f"{source}: no such results folder")
         for name in SweepFolder(source).finished():
             run = RunFolder(source, name)
-            summary = run.summary()
-            row = summary["row"]
+            row = run.summary()["row"]
             slug = run_slug(row["agent"], row["map"], float(row["noise"]))
-            run.copy_results(target.run(slug))
-            if "mean_episode_length" not in row and run.n_calls:
-                # a run summarised before the column existed: its call files still count its steps
-                steps = sum(call.useful_steps for call in run.read_calls())
-                row["mean_episode_length"] = steps / (row["episodes"] * row["seeds"])
-                target.run(slug).finish(summary)
-            grid["jobs"][slug] = run.stored_config()
-            copied.append(slug)
+            if slug in runs:
+                raise SweepError(
+                    f"{runs[slug].path} and {run.path} are both the run {slug}: collect one of them"
+                )
+            kept, config = target.run(slug).stored_config(), run.stored_config()
+            changes = [] if kept is None or config is None else config_changes(kept, config)
+            if changes:
+                raise SweepError(
+                    f"{target.run(slug).path} holds the run {slug} of another configuration "
+                    f"({'; '.join(changes)}); remove it first to replace it with {run.path}"
+                )
+            runs[slug] = run
+    copied = []
+    for slug, run in runs.items():
+        summary = run.summary()
+        row = summary["row"]
+        run.copy_results(target.run(slug))
+        if "mean_episode_length" not in row and run.n_calls:
+            # a run summarised before the column existed: its call files still count its steps
+            steps = sum(call.useful_steps for call in run.read_calls())
+            row["mean_episode_length"] = steps / (row["episodes"] * row["seeds"])
+            target.run(slug).finish(summary)
+        grid["jobs"][slug] = run.stored_config()
+        copied.append(slug)
     target.write_grid(grid)
     target.write_table(target.rows(list(grid["jobs"])))
     return copied

@@ -1,4 +1,5 @@
-"""The results layout, and the only code that knows its file names and formats:
+"""The results layout, and the only code that knows its file names (their formats:
+``experiments.sweep.files``):
 
     OUT/sweep.json                   the sweep's grid (``SweepFolder``)
     OUT/results.csv                  one row per finished run (pandas.read_csv reads it)
@@ -10,20 +11,14 @@
                                      part only); removed once the run is finished
     OUT/RUN/diverged.json            which seed went non-finite in which call (a stopped run)
     OUT/RUN/curves.npz, best.npz     the final evaluation's learning curves and heatmaps
+    OUT/RUN/policy.npz               the best snapshot's greedy policy (``experiments.watch``)
     OUT/RUN/summary.json             the final evaluation; its presence marks the run finished
-
-Every file is written to a temporary name and renamed, so a killed process leaves either
-the old file or the new one, never half of one.
 """
 
 from __future__ import annotations
 
-import csv
-import dataclasses
 import fcntl
 import hashlib
-import io
-import json
 import os
 import pickle
 import re
@@ -34,9 +29,19 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from agents import replay
-from dsmc.esr import CallResult, Checkpoint, RunConfig
+from dsmc.esr import CallResult, Checkpoint
 from experiments.sweep.errors import SweepError
+from experiments.sweep.files import (
+    atomic_savez,
+    atomic_write_bytes,
+    atomic_write_json,
+    config_changes,
+    from_host,
+    read_json,
+    read_npz,
+    to_host,
+    write_table,
+)
 
 CHECKPOINT_MAGIC = b"dsmc-esr checkpoint\n"
 CHECKPOINT_VERSION = 1
@@ -64,134 +69,6 @@ def run_slug(agent: str, map_name: str, noise: float) -> str:
     return f"{bounded(agent, clean(agent))}__{track}__{noise_text}"
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    tmp.replace(path)
-
-
-def atomic_write_json(path: Path, obj) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True, default=float) + "\n").encode())
-
-
-def atomic_savez(path: Path, **arrays) -> None:
-    buffer = io.BytesIO()
-    np.savez(buffer, **arrays)
-    atomic_write_bytes(path, buffer.getvalue())
-
-
-def read_json(path: Path, fix: str) -> dict:
-    """A JSON file of the results folder; a corrupt one is a SweepError naming it and ``fix``."""
-    try:
-        return json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise SweepError(f"{path} is corrupt or unreadable ({err}); {fix}") from None
-
-
-def read_npz(path: Path) -> dict[str, np.ndarray]:
-    with np.load(path) as data:
-        return {k: data[k] for k in data.files}
-
-
-def write_table(path: Path, rows: list[dict]) -> None:
-    if not rows:
-        return
-    columns = sorted({k for row in rows for k in row}, key=lambda k: (k not in ("agent", "map"), k))
-    buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, fieldnames=columns)
-    writer.writeheader()
-    for row in rows:
-        writer.writerow(row)
-    atomic_write_bytes(path, buffer.getvalue().encode())
-
-
-def read_table(path: Path) -> list[dict]:
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
-
-
-# --- checkpoints: any pytree, PRNG keys as their data, replay buffers cut ---------------------
-@dataclasses.dataclass(frozen=True)
-class _Key:
-    """A typed PRNG key array on the host: its implementation's name and raw data."""
-
-    impl: str
-    data: np.ndarray
-
-
-def _is_key(x) -> bool:
-    return isinstance(x, jax.Array) and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
-
-
-def to_host(tree):
-    """Any pytree as picklable numpy: keys as ``_Key``, replay buffers cut to their filled
-    part (``agents.replay.pack``): a checkpoint grows with the transitions stored."""
-    to_np = lambda x: (
-        _Key(str(jax.random.key_impl(x)), np.asarray(jax.random.key_data(x))) if _is_key(x) else np.asarray(x)
-    )
-    return jax.tree.map(to_np, replay.pack(tree))
-
-
-def from_host(tree, like):
-    """``to_host``'s inverse: keys rewrapped, buffers padded back to the shapes of ``like``
-    (any pytree of the same structure). Raises ValueError when ``tree`` does not fit it."""
-    is_key = lambda x: isinstance(x, _Key)
-    if jax.tree.structure(tree, is_leaf=is_key) != jax.tree.structure(replay.pack(like)):
-        raise ValueError("the checkpoint does not match this run's state")
-    back = lambda x: jax.random.wrap_key_data(x.data, impl=x.impl) if is_key(x) else x
-    restored = replay.unpack(jax.tree.map(back, tree, is_leaf=is_key), like)
-    for got, ref in zip(jax.tree.leaves(restored), jax.tree.leaves(like), strict=True):
-        if np.shape(got) != np.shape(ref):
-            raise ValueError("the checkpoint does not match this run's state")
-    return jax.tree.map(lambda x, ref: x if _is_key(ref) else jax.numpy.asarray(x, ref.dtype), restored, like)
-
-
-def _flat(record: dict, prefix: str = "") -> dict:
-    out = {}
-    for key, value in record.items():
-        if isinstance(value, dict):
-            out |= _flat(value, f"{prefix}{key}.")
-        else:
-            out[f"{prefix}{key}"] = value
-    return out
-
-
-DEFAULTS = _flat(
-    json.loads(json.dumps(dataclasses.asdict(RunConfig())))
-)  # a key a stored run lacks had its default then
-
-
-def _read_by_the_run(flat: dict) -> dict:
-    """The settings a run reads: not the other learner's section, and of a plain run's
-    [stage] only ``prop`` (the final evaluation's metric)."""
-    ppo = flat.get("learner", DEFAULTS["learner"]) == "ppo"
-    plain = flat.get("stage.method", DEFAULTS["stage.method"]) == "none"
-    skip = lambda key: (
-        key.startswith("dqn." if ppo else "ppo.")
-        or (plain and key.startswith("stage.") and key != "stage.prop")
-    )
-    return {k: v for k, v in flat.items() if not skip(k)}
-
-
-def config_changes(stored: dict, wanted: dict, ignore: tuple[str, ...] = ()) -> list[str]:
-    """The settings a run reads in which a stored run's record differs from the wanted
-    one, as "key: old -> new"; a key the stored record lacks (written before the key
-    existed) counts as its default."""
-    old, new = _flat(stored), _flat(wanted)
-    keys = set(old) | set(new)
-    old = _read_by_the_run({k: old.get(k, DEFAULTS.get(k)) for k in keys})
-    new = _read_by_the_run({k: new.get(k, DEFAULTS.get(k)) for k in keys})
-    changes = []
-    for key in sorted(set(old) | set(new)):
-        if key not in ignore and old.get(key) != new.get(key):
-            changes.append(f"{key}: {old.get(key)!r} -> {new.get(key)!r}")
-    return changes
-
-
 class RunFolder:
     """The files of one run (agent type, map, noise) under a results folder."""
 
@@ -200,6 +77,7 @@ class RunFolder:
         "summary.json",
         "curves.npz",
         "best.npz",
+        "policy.npz",
         "log.txt",
     )  # a finished run's small files
 
@@ -234,6 +112,12 @@ class RunFolder:
     @property
     def started(self) -> bool:
         return self.file("config.json").exists()
+
+    def holds_state(self) -> bool:
+        """Whether the folder holds any of a run's files beyond its configuration and log
+        (calls, checkpoint, summary, results, divergence mark)."""
+        names = ("checkpoint.pkl", "summary.json", "curves.npz", "best.npz", "diverged.json")
+        return any(self.file(n).exists() for n in names) or any(self.path.glob("call-*.npz"))
 
     # --- calls ---------------------------------------------------------------------------
     def write_call(self, i: int, result: CallResult) -> None:
@@ -340,6 +224,8 @@ class RunFolder:
         for name in self.KEPT:
             if self.file(name).exists():
                 shutil.copyfile(self.file(name), to.file(name))
+            else:  # never one run's summary beside another's heatmaps
+                to.file(name).unlink(missing_ok=True)
 
     def finish(self, summary: dict) -> None:
         atomic_write_json(self.file("summary.json"), summary)
@@ -362,6 +248,40 @@ class RunFolder:
     def read_best(self) -> dict[str, np.ndarray] | None:
         path = self.file("best.npz")
         return read_npz(path) if path.exists() else None
+
+    def write_policy(self, policy, seed: int, episode: int) -> None:
+        """The best snapshot's greedy policy: its pytree's leaves in order, and which
+        snapshot it is."""
+        leaves = {f"leaf_{i:03d}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(policy))}
+        atomic_savez(self.file("policy.npz"), seed=np.int64(seed), episode=np.int64(episode), **leaves)
+
+    def read_policy(self, template) -> tuple[object, dict[str, int]]:
+        """The kept policy in the structure of ``template`` (any pytree of the same
+        structure, shapes and dtypes: ``jax.eval_shape`` of the run's learner's policy), and
+        its ``seed`` and ``episode``; a SweepError where it is missing or does not fit."""
+        path = self.file("policy.npz")
+        if not path.exists():
+            raise SweepError(
+                f"{path} does not exist: the run is unfinished, or finished before runs kept their best "
+                "policy; its call files hold every snapshot (RunFolder.read_call)"
+            )
+        try:
+            data = read_npz(path)
+            snapshot = {"seed": int(data.pop("seed")), "episode": int(data.pop("episode"))}
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:
+            raise SweepError(f"{path} is corrupt ({err})") from None
+        like = jax.tree.leaves(template)
+        leaves = [data[k] for k in sorted(data)]
+        fits = len(leaves) == len(like) and all(
+            x.shape == tuple(y.shape) and x.dtype == y.dtype for x, y in zip(leaves, like, strict=False)
+        )
+        if not fits:
+            raise SweepError(
+                f"{path} does not fit this run's network (its config.json): not this run's policy"
+            )
+        return jax.tree.unflatten(
+            jax.tree.structure(template), [jax.numpy.asarray(x) for x in leaves]
+        ), snapshot
 
 
 class SweepFolder:

@@ -24,11 +24,19 @@ from experiments.sweep.presets import Job, job_record
 from experiments.sweep.progress import CallStats, Progress
 
 
-def prepare(folder: RunFolder, job: Job) -> None:
-    """The folder holds this job's run or none: a diverged run of another configuration
-    starts afresh; any other changed configuration is refused, naming what changed."""
+def check_folder(folder: RunFolder, job: Job) -> None:
+    """The folder holds this job's run or none, whether finished or not: a diverged run of
+    another configuration starts afresh; any other changed configuration is refused, naming
+    what changed, and so are a run's files without the ``config.json`` that says whose they
+    are (nothing is adopted that cannot be shown to match)."""
     wanted, stored = job_record(job), folder.stored_config()
-    if stored is not None:
+    if stored is None:
+        if folder.holds_state():
+            raise SweepError(
+                f"{folder.path} holds a run's files but no config.json, so nothing shows which "
+                f"configuration they are of; run again with --restart-run {folder.slug} to discard them"
+            )
+    else:
         changes = folder.compatible(wanted)
         track = (stored.get("track_sha1"), wanted["track_sha1"])
         if (
@@ -36,8 +44,9 @@ def prepare(folder: RunFolder, job: Job) -> None:
         ) and folder.diverged:  # the diverged run is of no use: start afresh
             folder.discard()
         elif changes:
+            kind = "finished run" if folder.summary() is not None else "run"
             raise SweepError(
-                f"{folder.path} holds a run of a different configuration ({'; '.join(changes)}); "
+                f"{folder.path} holds a {kind} of a different configuration ({'; '.join(changes)}); "
                 f"run again with --restart-run {folder.slug} to discard it, or use another --out"
             )
         elif track[0] != track[1]:
@@ -45,7 +54,6 @@ def prepare(folder: RunFolder, job: Job) -> None:
                 f"the track {job.config.map!r} changed since the run in {folder.path} started (content "
                 f"{track[0]} -> {track[1]}); restore it, or use another --out"
             )
-    folder.write_config(wanted)
 
 
 def call_stats(result: CallResult) -> CallStats:
@@ -68,6 +76,7 @@ def run_job(job: Job, out: Path, final_eval: str = "exact", label: str = "", dis
     ``display`` (``experiments.sweep.progress``; plain lines by default); a finished run's
     summary is returned as it is."""
     folder = RunFolder(out, job.slug)
+    check_folder(folder, job)
     if (summary := folder.summary()) is not None:
         if summary["row"].get("final_eval", final_eval) != final_eval:
             print(
@@ -81,7 +90,7 @@ def run_job(job: Job, out: Path, final_eval: str = "exact", label: str = "", dis
     except ValueError as err:
         raise SweepError(f"run {job.slug}: {err}") from None
     folder.path.mkdir(parents=True, exist_ok=True)
-    prepare(folder, job)
+    folder.write_config(job_record(job))
     plan = run.plan()
     state = run.init(jax.random.key(0))
     marked: dict[int, int] = {}
