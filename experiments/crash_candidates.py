@@ -80,7 +80,7 @@ def quantiles(values) -> str:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m experiments.crash_candidates", description=__doc__,
+    parser = argparse.ArgumentParser(allow_abbrev=False, prog="python -m experiments.crash_candidates", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     parser.add_argument("folder", type=Path, help="the run's folder (its config.json and call files)")
     parser.add_argument("episode", type=int, help="a snapshot at a U-stage: W + jU")

@@ -7,6 +7,7 @@ Each returns a Matplotlib figure; ``save`` writes it as PNG and PDF.
 
 from __future__ import annotations
 
+import os
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -60,7 +61,7 @@ def save(fig, folder: Path, name: str) -> str:
     """``fig`` as ``folder/name.png`` and ``.pdf`` (each written whole, then renamed); the
     PNG's path relative to the report."""
     for suffix in (".png", ".pdf"):
-        tmp = folder / f".{name}.tmp{suffix}"
+        tmp = folder / f".{name}.tmp{os.getpid()}{suffix}"  # two reports at once never share one
         fig.savefig(tmp, dpi=130, bbox_inches="tight")
         tmp.replace(folder / f"{name}{suffix}")
     plt.close(fig)

@@ -304,8 +304,11 @@ def table_lines(rows: list[dict]) -> list[str]:
 def build_report(out: Path) -> Path:
     """Draw every figure of the results folder ``out`` and write ``out/report.md``."""
     out = Path(out)
-    rows = reading_order(read_rows(out))
     folder = out / "figures"
+    for path, kind in ((folder, "a folder"), (out / "report.md", "a file")):
+        if path.exists() and path.is_dir() != (kind == "a folder"):
+            raise ReportError(f"{path} is in the way: the report writes it as {kind}; move it")
+    rows = reading_order(read_rows(out))
     folder.mkdir(parents=True, exist_ok=True)
     lines = ["# DSMC ESR sweep report", "", f"Results: `{out / 'results.csv'}` ({len(rows)} runs).", ""]
     lines += table_lines(rows)
@@ -338,7 +341,7 @@ def build_report(out: Path) -> Path:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m experiments.report", description=__doc__.split("\n\n")[0]
+        allow_abbrev=False, prog="python -m experiments.report", description=__doc__.split("\n\n")[0]
     )
     parser.add_argument(
         "out",

@@ -47,7 +47,7 @@ def measure(map_name: str, noise: float, episodes: int, seeds: int) -> dict:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m experiments.scaling", description=__doc__.split("\n\n")[0]
+        allow_abbrev=False, prog="python -m experiments.scaling", description=__doc__.split("\n\n")[0]
     )
     parser.add_argument("--map", default="barto-small")
     parser.add_argument("--noise", type=float, default=0.1)

@@ -122,7 +122,7 @@ def measure(run: Run, folder: RunFolder, runs: int, resamples: int, seed: int) -
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m experiments.selection_bias", description=__doc__,
+    parser = argparse.ArgumentParser(allow_abbrev=False, prog="python -m experiments.selection_bias", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     parser.add_argument("folder", type=Path, help="a run's folder: its call files, or its kept results")
     parser.add_argument("--eps", type=float, default=0.05, help="DSMC's eps (default 0.05, section 4.2's)")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -102,7 +103,7 @@ def save_figure(ax, path: str | Path) -> Path:
     """Save the axes' figure (PNG or PDF by suffix) atomically and close it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")  # two processes never share one
     ax.figure.savefig(tmp, dpi=150, bbox_inches="tight")
     plt.close(ax.figure)
     tmp.replace(path)

@@ -3,6 +3,7 @@
 
 import contextlib
 import io
+import shutil
 from pathlib import Path
 
 import jax
@@ -210,3 +211,30 @@ def test_train_refuses_seeds_that_are_no_seeds(seeds):
     config = RunConfig(map="barto-small", episodes=200, seeds=1, snapshot_every=100)
     with pytest.raises(ValueError, match="seeds must be distinct whole numbers >= 0"):
         train(config, jax.random.key(0), seeds=seeds)
+
+
+def test_run_files_of_the_wrong_shape_and_paths_in_the_way_are_named(tmp_path, finished_tiny_run):
+    from experiments import report
+    from experiments.sweep.collect import collect
+    from experiments.sweep.files import atomic_write_json
+    from experiments.sweep.folder import RunFolder
+
+    run = RunFolder(tmp_path / "shapes", "r")
+    for bad in ([], {"best_by_seed": {}}, {"row": "x"}, {"row": {}, "best_by_seed": [0.5]}):
+        atomic_write_json(run.file("summary.json"), bad)
+        with pytest.raises(SweepError, match=r"summary.json is no run summary"):
+            run.summary()
+    source = tmp_path / "src"
+    shutil.copytree(finished_tiny_run.folder, source / finished_tiny_run.folder.name)
+    (tmp_path / "afile").write_text("")
+    with pytest.raises(SweepError, match="--into .*afile is a file"):
+        collect([source], tmp_path / "afile")
+    with pytest.raises(SweepError, match="is the source .* itself"):
+        collect([source], source)
+    (source / "figures").write_text("")
+    code, err = _cli(report.main, str(source))
+    assert code == 2 and "figures is in the way: the report writes it as a folder" in err
+    (source / "figures").unlink()
+    (source / "report.md").mkdir()
+    code, err = _cli(report.main, str(source))
+    assert code == 2 and "report.md is in the way: the report writes it as a file" in err

@@ -24,3 +24,12 @@ def test_a_command_gets_its_arguments_and_bad_ones_exit_2(capsys):
     with pytest.raises(SystemExit) as stop:
         cli.main(["sweep", "--help"])
     assert stop.value.code == 0 and "--preset" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("command", sorted(cli.COMMANDS))
+def test_no_command_takes_an_abbreviated_flag(command, capsys):
+    # argparse would read "--hel" as --help and exit 0: every parser refuses abbreviations
+    module = importlib.import_module(cli.COMMANDS[command][0])
+    with pytest.raises(SystemExit) as stopped:
+        module.main(["--hel"])
+    assert stopped.value.code == 2, command

@@ -1,6 +1,7 @@
 """Differential test against racetrackgym itself, and replays of recorded racetrackgym runs."""
 
 import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -109,10 +110,10 @@ def test_matches_racetrackgym(name, reference):
 
 
 @pytest.mark.parametrize("map_name", ["maze", "river-deadend"])
-def test_golden_replays(shared_dir, map_name):
-    path = shared_dir / "golden" / f"racetrackgym_{map_name}.jsonl"
-    if not path.exists():
-        pytest.skip(f"{path} is absent")
+def test_golden_replays(map_name):
+    # trajectories recorded with racetrackgym itself (noise 0), kept in the repository so
+    # that a fresh clone checks them too
+    path = Path(__file__).parent / "data" / "golden" / f"racetrackgym_{map_name}.jsonl"
     runs = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
     env = Racetrack(load_track(map_name))
     step = jax.jit(lambda s, a, p: env.step(jax.random.key(0), s, a, p))

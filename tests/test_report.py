@@ -36,3 +36,17 @@ def test_curves_smooth_to_their_own_length_and_draw_the_seeds_spread():
     series = figures.Series("run", np.arange(4), np.ones((4, 2)))
     fig = figures.curves([figures.Panel("p", [series])], "t")
     assert len(fig.axes[0].collections) == 1  # the seeds' range, shaded
+
+
+def test_the_best_limit_figure_is_per_noise_and_only_where_limits_differ():
+    from experiments.report import _several_limits, best_limit_rows
+
+    row = {"map": "maze", "noise": "0.1", "learner": "dqn", "method": "eidp", "prop": "grp", "strategy": "random"}
+    rows = [
+        {**row, "agent": "a", "limit": "single", "initial_grp": "0.2"},
+        {**row, "agent": "b", "limit": "max", "initial_grp": "0.5"},
+        {**row, "agent": "c", "limit": "single", "initial_grp": "0.9", "noise": "0.5"},
+    ]
+    assert _several_limits(rows) and not _several_limits([rows[0], rows[2]])
+    best = best_limit_rows(rows)
+    assert sorted((r["noise"], r["initial_grp"]) for r in best) == [("0.1", "0.5"), ("0.5", "0.9")]

@@ -70,7 +70,7 @@ def test_sweep_resumes_after_sigkill_with_the_same_table(tmp_path):
     assert report.returncode == 0, report.stderr
     text = (killed / "report.md").read_text()
     assert "figures/initial_grp.png" in text and (killed / "figures" / "initial_grp.pdf").exists()
-    assert "figures/initial_grp_best_limit.png" in text  # one bar per strategy, its best limit
+    assert "figures/initial_grp_best_limit.png" not in text  # one limit ran: that figure would repeat
 
 
 def test_ray_executor_on_a_local_cluster(tmp_path):

@@ -24,6 +24,7 @@ DESCRIPTION = package.__doc__.split("\n\nModules:")[0]
 
 def parse_args(argv):
     parser = argparse.ArgumentParser(
+        allow_abbrev=False,
         prog="python -m experiments.sweep",
         description=DESCRIPTION,
         formatter_class=argparse.RawDescriptionHelpFormatter,

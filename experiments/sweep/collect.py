@@ -23,8 +23,12 @@ from experiments.sweep.folder import RunFolder, SweepFolder, run_slug
 
 def collect(sources: list[Path], into: Path) -> list[str]:
     """Copy every finished run of ``sources`` into ``into``; returns their folder names."""
+    if into.exists() and not into.is_dir():
+        raise SweepError(f"--into {into} is a file: name a folder")
+    for source in sources:
+        if source.is_dir() and into.exists() and into.resolve() == source.resolve():
+            raise SweepError(f"--into {into} is the source {source} itself: name another folder")
     target = SweepFolder(into)
-    into.mkdir(parents=True, exist_ok=True)
     grid = target.read_grid() or {"preset": "collected", "jobs": {}}
     runs: dict[str, RunFolder] = {}  # every run to copy, checked before any file is written
     for source in sources:
@@ -46,6 +50,7 @@ def collect(sources: list[Path], into: Path) -> list[str]:
                     f"({'; '.join(changes)}); remove it first to replace it with {run.path}"
                 )
             runs[slug] = run
+    into.mkdir(parents=True, exist_ok=True)
     copied = []
     for slug, run in runs.items():
         summary = run.summary()
@@ -64,7 +69,7 @@ def collect(sources: list[Path], into: Path) -> list[str]:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m experiments.sweep.collect", description=__doc__,
+    parser = argparse.ArgumentParser(allow_abbrev=False, prog="python -m experiments.sweep.collect", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     parser.add_argument("sources", nargs="+", type=Path, help="results folders of sweeps")
     parser.add_argument("--into", type=Path, required=True, help="the folder to keep")

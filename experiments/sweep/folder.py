@@ -232,8 +232,17 @@ class RunFolder:
         self.file("checkpoint.pkl").unlink(missing_ok=True)  # the summary and the calls hold everything kept
 
     def summary(self) -> dict | None:
+        """The finished run's summary, checked: a ``row`` and ``best_by_seed`` mapping; None
+        while the run is unfinished."""
         path = self.file("summary.json")
-        return read_json(path, "remove that run's folder to run it again") if path.exists() else None
+        if not path.exists():
+            return None
+        fix = "remove that run's folder to run it again"
+        summary = read_json(path, fix)
+        shaped = isinstance(summary, dict) and isinstance(summary.get("row"), dict)
+        if not (shaped and isinstance(summary.get("best_by_seed", {}), dict)):
+            raise SweepError(f"{path} is no run summary (a row and best_by_seed by seed); {fix}")
+        return summary
 
     def write_curves(self, curves: dict) -> None:
         atomic_savez(self.file("curves.npz"), **{k: np.asarray(v) for k, v in curves.items() if len(v)})
