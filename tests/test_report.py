@@ -41,7 +41,14 @@ def test_curves_smooth_to_their_own_length_and_draw_the_seeds_spread():
 def test_the_best_limit_figure_is_per_noise_and_only_where_limits_differ():
     from experiments.report import _several_limits, best_limit_rows
 
-    row = {"map": "maze", "noise": "0.1", "learner": "dqn", "method": "eidp", "prop": "grp", "strategy": "random"}
+    row = {
+        "map": "maze",
+        "noise": "0.1",
+        "learner": "dqn",
+        "method": "eidp",
+        "prop": "grp",
+        "strategy": "random",
+    }
     rows = [
         {**row, "agent": "a", "limit": "single", "initial_grp": "0.2"},
         {**row, "agent": "b", "limit": "max", "initial_grp": "0.5"},
