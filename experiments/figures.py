@@ -7,7 +7,6 @@ Each returns a Matplotlib figure; ``save`` writes it as PNG and PDF.
 
 from __future__ import annotations
 
-import os
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,7 +18,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from racetrack_jax import Track  # noqa: E402
-from racetrack_jax.render import draw_heatmap  # noqa: E402
+from racetrack_jax.render import draw_heatmap, save_figure  # noqa: E402
 
 BASELINE_COLOUR, METHOD_COLOUR = "#7f8c8d", "#2980b9"
 SMOOTHING = 5  # points of the centred moving mean the curves draw (a block or call each)
@@ -61,10 +60,7 @@ def save(fig, folder: Path, name: str) -> str:
     """``fig`` as ``folder/name.png`` and ``.pdf`` (each written whole, then renamed); the
     PNG's path relative to the report."""
     for suffix in (".png", ".pdf"):
-        tmp = folder / f".{name}.tmp{os.getpid()}{suffix}"  # two reports at once never share one
-        fig.savefig(tmp, dpi=130, bbox_inches="tight")
-        tmp.replace(folder / f"{name}{suffix}")
-    plt.close(fig)
+        save_figure(fig, folder / f"{name}{suffix}", dpi=130, close=suffix == ".pdf")
     return f"{folder.name}/{name}.png"
 
 

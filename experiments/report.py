@@ -70,6 +70,12 @@ def _bars(out: Path, rows: list[dict], column: str, title: str, folder: Path, na
     return figures.save(fig, folder, name)
 
 
+def _strategy_key(row: dict) -> tuple:
+    """What the distance limit is chosen over: the section, learner, method, property and
+    strategy of an agent type."""
+    return (*section_of(row), row["learner"], row["method"], row["prop"], row["strategy"])
+
+
 def best_limit_rows(rows: list[dict]) -> list[dict]:
     """Thesis Figures 6.x: per section and method (EIDP / EPRP, G / R, learner), one row
     per strategy, the distance limit of the best initial GRP (initial return for R;
@@ -81,7 +87,7 @@ def best_limit_rows(rows: list[dict]) -> list[dict]:
         if not r.get("strategy"):
             best[(*section_of(r), r["agent"])] = r
             continue
-        key = (*section_of(r), r["learner"], r["method"], r["prop"], r["strategy"])
+        key = _strategy_key(r)
         if key not in best or metric(r) > metric(best[key]):
             best[key] = r
     return [
@@ -98,8 +104,7 @@ def _several_limits(rows: list[dict]) -> bool:
     limits: dict[tuple, set] = {}
     for r in rows:
         if r.get("strategy"):
-            key = (*section_of(r), r["learner"], r["method"], r["prop"], r["strategy"])
-            limits.setdefault(key, set()).add(r["limit"])
+            limits.setdefault(_strategy_key(r), set()).add(r["limit"])
     return any(len(v) > 1 for v in limits.values())
 
 

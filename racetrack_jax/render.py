@@ -99,12 +99,14 @@ def draw_heatmap(
     return ax
 
 
-def save_figure(ax, path: str | Path) -> Path:
-    """Save the axes' figure (PNG or PDF by suffix) atomically and close it."""
-    path = Path(path)
+def save_figure(ax, path: str | Path, dpi: int = 150, close: bool = True) -> Path:
+    """Save the figure of ``ax`` (axes or a figure itself; PNG or PDF by suffix) atomically,
+    and close it unless ``close`` is False (to save it again in another format)."""
+    path, figure = Path(path), ax.figure  # a Figure's .figure is itself
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")  # two processes never share one
-    ax.figure.savefig(tmp, dpi=150, bbox_inches="tight")
-    plt.close(ax.figure)
+    figure.savefig(tmp, dpi=dpi, bbox_inches="tight")
+    if close:
+        plt.close(figure)
     tmp.replace(path)
     return path

@@ -24,7 +24,7 @@ def pytest_xdist_auto_num_workers(config):
     sets it); xdist itself asks psutil, which counts the machine's cores."""
     if os.environ.get("PYTEST_XDIST_AUTO_NUM_WORKERS"):
         return None  # xdist's own variable decides
-    from experiments.sweep.executors import usable_cores  # the sweep's own count of them
+    from experiments.sweep.cores import usable_cores  # the sweep's own count (no JAX import)
 
     return usable_cores()
 

@@ -8,6 +8,7 @@ All seeds of one (agent type, map) train in one vmapped process; re-running the 
 command skips finished runs and resumes unfinished ones from their last finished call.
 
 Modules: ``presets`` (schema, grid expansion, jobs), ``folder`` (the results layout: the only
-code that knows file names and formats), ``runner`` (one run), ``executors`` (local pool,
-Ray), ``budget`` (memory check, cost estimate), ``progress``, ``cli`` (the command).
+code that knows file names), ``files`` (their formats), ``runner`` (one run), ``executors``
+(local pool, Ray; ``cores``: the cores it may use), ``budget`` (memory check, cost estimate),
+``progress``, ``cli`` (the command).
 """

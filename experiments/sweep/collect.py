@@ -30,30 +30,31 @@ def collect(sources: list[Path], into: Path) -> list[str]:
             raise SweepError(f"--into {into} is the source {source} itself: name another folder")
     target = SweepFolder(into)
     grid = target.read_grid() or {"preset": "collected", "jobs": {}}
-    runs: dict[str, RunFolder] = {}  # every run to copy, checked before any file is written
+    # every run to copy, with its summary and config, checked before any file is written
+    runs: dict[str, tuple[RunFolder, dict, dict | None]] = {}
     for source in sources:
         if not source.is_dir():
             raise SweepError(f"{source}: no such results folder")
         for name in SweepFolder(source).finished():
             run = RunFolder(source, name)
-            row = run.summary()["row"]
+            summary, config = run.summary(), run.stored_config()
+            row = summary["row"]
             slug = run_slug(row["agent"], row["map"], float(row["noise"]))
             if slug in runs:
                 raise SweepError(
-                    f"{runs[slug].path} and {run.path} are both the run {slug}: collect one of them"
+                    f"{runs[slug][0].path} and {run.path} are both the run {slug}: collect one of them"
                 )
-            kept, config = target.run(slug).stored_config(), run.stored_config()
+            kept = target.run(slug).stored_config()
             changes = [] if kept is None or config is None else config_changes(kept, config)
             if changes:
                 raise SweepError(
                     f"{target.run(slug).path} holds the run {slug} of another configuration "
                     f"({'; '.join(changes)}); remove it first to replace it with {run.path}"
                 )
-            runs[slug] = run
+            runs[slug] = (run, summary, config)
     into.mkdir(parents=True, exist_ok=True)
     copied = []
-    for slug, run in runs.items():
-        summary = run.summary()
+    for slug, (run, summary, config) in runs.items():
         row = summary["row"]
         run.copy_results(target.run(slug))
         if "mean_episode_length" not in row and run.n_calls:
@@ -61,7 +62,7 @@ def collect(sources: list[Path], into: Path) -> list[str]:
             steps = sum(call.useful_steps for call in run.read_calls())
             row["mean_episode_length"] = steps / (row["episodes"] * row["seeds"])
             target.run(slug).finish(summary)
-        grid["jobs"][slug] = run.stored_config()
+        grid["jobs"][slug] = config
         copied.append(slug)
     target.write_grid(grid)
     target.write_table(target.rows(list(grid["jobs"])))

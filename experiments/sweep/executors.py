@@ -16,6 +16,7 @@ from pathlib import Path
 
 import jax
 
+from experiments.sweep.cores import usable_cores
 from experiments.sweep.errors import SweepError
 from experiments.sweep.presets import Job
 from experiments.sweep.progress import LiveDisplay, PlainDisplay, QueueDisplay, forward_events
@@ -79,13 +80,6 @@ def _quiet_child(parent: int) -> None:
     """The events' manager: Ctrl-C is the sweep's to handle, and it dies with the sweep."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _die_with_parent(parent)
-
-
-def usable_cores() -> int:
-    """The cores this process may run on (its CPU affinity, as ``taskset`` sets it), not
-    the machine's."""
-    affinity = getattr(os, "sched_getaffinity", None)
-    return len(affinity(0)) if affinity is not None else (os.cpu_count() or 1)
 
 
 def default_jobs(n_runs: int) -> int:

@@ -80,6 +80,9 @@ class RunFolder:
         "policy.npz",
         "log.txt",
     )  # a finished run's small files
+    RESULTS = tuple(
+        n for n in KEPT if n not in ("config.json", "log.txt")
+    )  # what the final evaluation writes
 
     def __init__(self, out: Path, slug: str):
         self.slug, self.path = slug, out / slug
@@ -113,11 +116,14 @@ class RunFolder:
     def started(self) -> bool:
         return self.file("config.json").exists()
 
+    def _partial_files(self) -> list[Path]:
+        """The files of a run in progress: its calls, checkpoint and divergence mark."""
+        return [*self.path.glob("call-*.npz"), self.file("checkpoint.pkl"), self.file("diverged.json")]
+
     def holds_state(self) -> bool:
-        """Whether the folder holds any of a run's files beyond its configuration and log
-        (calls, checkpoint, summary, results, divergence mark)."""
-        names = ("checkpoint.pkl", "summary.json", "curves.npz", "best.npz", "diverged.json")
-        return any(self.file(n).exists() for n in names) or any(self.path.glob("call-*.npz"))
+        """Whether the folder holds any of a run's files beyond its configuration and log."""
+        results = [self.file(n) for n in self.RESULTS]
+        return any(path.exists() for path in self._partial_files() + results)
 
     # --- calls ---------------------------------------------------------------------------
     def write_call(self, i: int, result: CallResult) -> None:
@@ -211,10 +217,11 @@ class RunFolder:
 
     def discard(self, keep_config: bool = True) -> None:
         """Remove the partial state (call files, checkpoint, divergence mark); with
-        ``keep_config=False`` the configuration and any summary too (a fresh start)."""
-        stale = [*self.path.glob("call-*.npz"), self.file("checkpoint.pkl"), self.file("diverged.json")]
+        ``keep_config=False`` the configuration and the final evaluation's files too (a fresh
+        start: no policy of the old run is left beside the new one's configuration)."""
+        stale = self._partial_files()
         if not keep_config:
-            stale += [self.file(n) for n in ("config.json", "summary.json", "curves.npz", "best.npz")]
+            stale += [self.file(n) for n in ("config.json", *self.RESULTS)]
         for path in stale:
             path.unlink(missing_ok=True)
 
