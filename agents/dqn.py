@@ -45,7 +45,15 @@ class DQNConfig:
     to 0.1%, and contradicts the purpose its own text gives the target: that after a
     destructive update "the target network is only partially affected" and "will remain
     sufficiently accurate for multiple iterations". So the formula is read as a transposed
-    tau, and the update the text describes is the one run."""
+    tau, and the update the text describes is the one run.
+
+    The project's learner options (off by default, the thesis's DQN; issue 34's screening):
+    ``double``: double Q-learning's target (van Hasselt et al. 2016), the online network
+    choosing the next action and the target network valuing it, y = r + gamma
+    Q_target(s', argmax_a' Q(s', a')), against the max target's overestimation (max |Q| of
+    135-607 where no return exceeds 100, at noise 0.5). ``layer_norm``: LayerNorm after
+    each hidden Dense layer (before its ReLU), which keeps the features' scale fixed as the
+    network learns (Ba et al. 2016)."""
 
     lr: float = 8e-4
     batch_size: int = 512
@@ -64,6 +72,8 @@ class DQNConfig:
     per_eps: float = 1e-6
     beta_start: float = 0.4
     scale_inputs: bool = False  # the thesis's raw features (docs/measurements.md: scaling)
+    double: bool = False
+    layer_norm: bool = False
 
     def __post_init__(self):
         check_fields(self, DQN_FIELDS)
@@ -93,6 +103,8 @@ DQN_FIELDS = {
     "per_eps": Number(0.0, 1.0, open_low=True),
     "beta_start": Number(0.0, 1.0),
     "scale_inputs": Flag(),
+    "double": Flag(),
+    "layer_norm": Flag(),
 }
 
 
@@ -116,10 +128,18 @@ def replay_capacity(config: DQNConfig, total_episodes: int, max_steps: int) -> i
     return max(min(config.capacity or MAX_CAPACITY, most), config.batch_size)
 
 
-def td_loss(apply_fn, params, target_params, obs, action, reward, next_obs, terminal, weight, gamma):
+def td_loss(
+    apply_fn, params, target_params, obs, action, reward, next_obs, terminal, weight, gamma, double=False
+):
     """The weighted squared TD error of Algorithm 2 line 11 / Algorithm 3 line 13 and the
-    TD errors: y = r + gamma max_a' Q_target(s', a') (y = r when terminal)."""
-    bootstrap = apply_fn(target_params, next_obs).max(-1)
+    TD errors: y = r + gamma max_a' Q_target(s', a') (y = r when terminal); with ``double``,
+    y = r + gamma Q_target(s', argmax_a' Q_params(s', a'))."""
+    next_q = apply_fn(target_params, next_obs)
+    if double:
+        choice = jnp.argmax(apply_fn(params, next_obs), -1)
+        bootstrap = jnp.take_along_axis(next_q, choice[:, None], -1)[:, 0]
+    else:
+        bootstrap = next_q.max(-1)
     target = reward + gamma * jnp.where(terminal, 0.0, bootstrap)
     q_sa = jnp.take_along_axis(apply_fn(params, obs), action[:, None], -1)[:, 0]
     td = jax.lax.stop_gradient(target) - q_sa
@@ -138,7 +158,10 @@ class DQN:
         self.act_uniforms = 2
         self.update_words = config.batch_size
         self.network = MLP(
-            out=N_ACTIONS, hidden=config.hidden, scale=input_scale(env) if config.scale_inputs else None
+            out=N_ACTIONS,
+            hidden=config.hidden,
+            scale=input_scale(env) if config.scale_inputs else None,
+            layer_norm=config.layer_norm,
         )
         # Adam over the parameters raveled into one vector: the same arithmetic, one kernel
         # per Adam quantity instead of one per layer's weight and bias (bench train counts them)
@@ -212,7 +235,7 @@ class DQN:
         weight = jnp.ones_like(reward)
         _, (td, _) = td_loss(
             self.q_values, state.target_params, state.params, obs, action, reward, next_obs, terminal,
-            weight, cfg.gamma,
+            weight, cfg.gamma, cfg.double,
         )  # fmt: skip
         return (jnp.abs(td) + cfg.per_eps) ** cfg.per_alpha
 
@@ -243,7 +266,7 @@ class DQN:
         item = rb.gather(replay, self.env, index)
         batch = self._batch(item)
         loss_fn = lambda params: td_loss(
-            self.q_values, params, state.target_params, *batch, weight, cfg.gamma
+            self.q_values, params, state.target_params, *batch, weight, cfg.gamma, cfg.double
         )
         (loss, (td, q_sa)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
         updates, opt_state = self.optimizer.update(grads, state.opt_state, state.params)

@@ -15,18 +15,21 @@ MAX_WIDTH = 4096  # units per hidden layer: wider is no network of this task, an
 
 
 class MLP(nn.Module):
-    """``x * scale`` through Dense-ReLU layers of ``hidden`` widths and a linear head."""
+    """``x * scale`` through Dense-ReLU layers of ``hidden`` widths (with ``layer_norm``,
+    Dense-LayerNorm-ReLU) and a linear head."""
 
     out: int
     hidden: Sequence[int] = (64, 64)
     scale: tuple[float, ...] | None = None
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, x):
         if self.scale is not None:
             x = x * jnp.asarray(self.scale, jnp.float32)
         for width in self.hidden:
-            x = nn.relu(nn.Dense(width)(x))
+            x = nn.Dense(width)(x)
+            x = nn.relu(nn.LayerNorm()(x) if self.layer_norm else x)
         return nn.Dense(self.out)(x)
 
 

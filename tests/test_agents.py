@@ -353,3 +353,35 @@ def test_dqnpr_sets_a_priority_once_unless_per_refresh(env):
         assert int(after.updates) == int(state.updates) + 1  # the gradient step was taken
         moved = (np.asarray(rb.priorities(after.replay)) != before).sum()
         assert (moved > 0) == bool(changed), moved  # refreshed: the sampled transitions' priorities
+
+
+def test_double_q_target_values_the_online_choice_with_the_target_network():
+    from agents.dqn import td_loss
+
+    q_table = lambda params, obs: params[obs]  # a "network" that looks Q up by state
+    online = jnp.array([[0.0, 0.0, 0.0], [1.0, 5.0, 2.0]])  # at s' = 1 it chooses action 1
+    target = jnp.array([[0.0, 0.0, 0.0], [9.0, 3.0, 4.0]])  # and values it at 3 (its max: 9)
+    batch = (
+        jnp.array([0]),
+        jnp.array([0]),
+        jnp.array([1.0]),
+        jnp.array([1]),
+        jnp.array([False]),
+        jnp.ones(1),
+    )
+    for double, bootstrap in ((False, 9.0), (True, 3.0)):
+        _, (td, q_sa) = td_loss(q_table, online, target, *batch, 0.5, double)
+        np.testing.assert_allclose(td, 1.0 + 0.5 * bootstrap - 0.0)
+
+
+def test_layer_norm_makes_the_initial_network_blind_to_the_inputs_scale(env):
+    from agents.networks import MLP
+
+    obs = env.observation(jnp.array([[3, 4]]), jnp.array([[1, -1]]))
+    for layer_norm in (False, True):
+        net = MLP(out=9, hidden=(16, 16), layer_norm=layer_norm)
+        params = net.init(jax.random.key(0), obs)
+        assert ("LayerNorm_0" in params["params"]) == layer_norm
+        # Dense's bias starts at 0, so at init only the normalised net ignores a scaled input
+        same = np.allclose(net.apply(params, obs), net.apply(params, 3.0 * obs), rtol=1e-4, atol=1e-5)
+        assert same == layer_norm

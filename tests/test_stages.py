@@ -231,7 +231,7 @@ def test_crash_group_size_counts_distinct_states_when_c_is_a_set(candidates):
         config=StageConfig(method="eidp", strategy="crash", limit="single", candidates=candidates),
     )
     c = Candidates(count=count, qual=jnp.zeros(4), ring=jnp.zeros(5, jnp.int32), ep_t=jnp.int32(0), rnd=None)
-    scores = np.asarray(CrashStrategy(ctx).scores(c, jax.random.key(0)))
+    scores = np.asarray(CrashStrategy(ctx).scores(c, jax.random.key(0), None))
     best = int(np.argmax(scores))
     # a set: cell 1's group (3 distinct states) beats cell 0's (1); a multiset counts crashes
     assert (cells[best] == 1) if candidates == "set" else (best == 0)
@@ -271,3 +271,32 @@ def test_value_drop_at_the_step_cap_follows_the_learners_rule(cap_terminal):
     out = ValueStrategy(ctx).observe(c, step, jnp.int32(1), jnp.bool_(True))
     # terminal cap: V(s) - r = 50 - 0; bootstrapped cap: V(s) - V(s') = 50 - 30
     assert float(out.qual[1]) == (50.0 if cap_terminal else 20.0)
+
+
+def test_frontier_scores_the_walks_first_candidates_by_their_evaluation():
+    from types import SimpleNamespace
+
+    from dsmc.esr.pseudo import FRONTIER_POOL, Candidates, FrontierStrategy
+
+    e_of = jnp.array([0.0, 1.0, 0.5, 0.9, 0.1, 0.45, 0.5, 0.5])  # E(J_s) of states 0-7
+    count = jnp.array([1, 1, 1, 1, 1, 1, 0, 0], jnp.int32)  # states 6 and 7 are no candidates
+
+    def strategy(budget):
+        ctx = SimpleNamespace(
+            config=StageConfig(method="eidp", strategy="frontier", limit="single", B=budget),
+            env=SimpleNamespace(track=SimpleNamespace(free_cells=np.zeros((40, 2)))),
+            space=SimpleNamespace(size=8),
+            evaluator=lambda policy, states, key: e_of[states],
+        )
+        return FrontierStrategy(ctx)
+
+    c = Candidates(count=count, qual=jnp.zeros(8), ring=jnp.zeros(5, jnp.int32), ep_t=jnp.int32(0), rnd=None)
+    # B = 2: a pool of 8 holds every candidate, ranked by closeness to E = 1/2
+    scores = np.asarray(strategy(2).scores(c, jax.random.key(0), None))
+    assert np.isneginf(scores[6:]).all() and np.isfinite(scores[:6]).all()
+    assert list(np.argsort(-scores)[:3]) == [2, 5, 3] or list(np.argsort(-scores)[:3]) == [2, 5, 4]
+    assert scores[[3, 4]].min() > scores[[0, 1]].max()  # 0.09 beats the sure states' 0
+    # B = 1: the pool is the walk's first FRONTIER_POOL candidates, the rest unscored
+    for key in range(5):
+        scores = np.asarray(strategy(1).scores(c, jax.random.key(key), None))
+        assert np.isfinite(scores).sum() == FRONTIER_POOL and np.isneginf(scores[6:]).all()

@@ -4,7 +4,7 @@ import json
 import re
 
 import pytest
-from sweep_helpers import TINY, sweep_main
+from sweep_helpers import ROOT, TINY, sweep_main
 
 from dsmc.esr import Run
 from experiments.sweep.budget import space_memory
@@ -40,6 +40,26 @@ def test_presets_expand_to_the_thesis_grids():
     hansen = build_jobs(load_preset("hansen"))
     assert {j.config.stage.method for j in hansen} == {"none", "eidp", "eprp"}
     assert {j.config.stage.limit for j in hansen if j.config.stage.restarts} == {"regions2"}
+
+
+def test_the_screening_changes_only_its_named_options_against_the_committed_run():
+    """Issue 34's screening compares against thesis-g-best's committed EIDP-G random regions2
+    on hansen-bigger, seed for seed: each agent type differs from it in its options only."""
+    from experiments.sweep.files import config_changes
+    from experiments.sweep.presets import job_record
+
+    committed = ROOT / "results/reproduction/EIDP-G_random_regions2__hansen-bigger__0.25/config.json"
+    stored = json.loads(committed.read_text())
+    changes = {
+        job.agent: {c.split(":")[0] for c in config_changes(stored, job_record(job), ignore=("agent",))}
+        for job in build_jobs(load_preset("screen-esr-plus"))
+    }
+    assert changes == {
+        "EIDP-G frontier regions2": {"stage.strategy"},
+        "EIDP-G random regions2 double": {"dqn.double"},
+        "EIDP-G random regions2 layer norm": {"dqn.layer_norm"},
+        "EIDP-G frontier regions2 joint double": {"stage.strategy", "stage.eidp_share", "dqn.double"},
+    }
 
 
 def test_collision_rule_is_a_run_option(tmp_path):

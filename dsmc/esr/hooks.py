@@ -71,6 +71,7 @@ class StageContext:
     original: jax.Array  # bool[N]: the original initial states
     cells: jax.Array  # int32[N]: each state's cell
     features: jax.Array  # float32[N, 4]: (x, y, vx, vy), for the max distance limit
+    evaluator: Evaluator  # the stages' E(J), for the frontier strategy
 
 
 class CandidateObserver:
@@ -122,6 +123,7 @@ class ESRHooks:
                 original=jnp.asarray(original),
                 cells=jnp.asarray(track.cell_index(self.space.pos), jnp.int32),
                 features=jnp.asarray(np.concatenate([self.space.pos, self.space.vel], -1), jnp.float32),
+                evaluator=self.evaluator,
             )
             self.pseudo = PseudoStates(ctx, self.budget, self.n_sets)
         self.observer = None if self.pseudo is None else CandidateObserver(self.pseudo)
@@ -191,8 +193,9 @@ class ESRHooks:
         the frontier: goal distances of the new pseudo states and of the states the
         learner considered since the last U-stage."""
         k_select, k_eval = jax.random.split(key)
-        candidates, p = self.pseudo.select(esr.candidates, esr.pseudo, k_select)
-        e_pseudo = self.evaluator(self.learner.policy(learner_state), jnp.maximum(p.states, 0), k_eval)
+        policy = self.learner.policy(learner_state)
+        candidates, p = self.pseudo.select(esr.candidates, esr.pseudo, k_select, policy)
+        e_pseudo = self.evaluator(policy, jnp.maximum(p.states, 0), k_eval)
         p = p.replace(e=jnp.where(p.valid, e_pseudo, 0.0))
         pseudo_cells = jnp.where(p.valid, self.pseudo.ctx.cells[jnp.maximum(p.states, 0)], self.n_cells)
         per_cell = jnp.zeros(self.n_cells, jnp.int32).at[pseudo_cells].add(1, mode="drop")

@@ -141,8 +141,9 @@ class Strategy:
     """One pseudo-state strategy: ``observe(c, step, state, fresh)`` adds the candidate of
     one observed step (``agents.loop.ObservedStep``; ``state``: its state index, ``fresh``:
     whether it may be a candidate, i.e. the seed moved and the state is no original) to C;
-    ``scores`` ranks C's states for the distance-limited selection (higher first, -inf: not
-    in C). ``uniforms``: uniforms per step that ``observe`` needs."""
+    ``scores(c, key, policy)`` ranks C's states for the distance-limited selection (higher
+    first, -inf: not in C; ``policy``: the learner's current greedy policy, which only the
+    frontier strategy reads). ``uniforms``: uniforms per step that ``observe`` needs."""
 
     uniforms = 0
 
@@ -173,7 +174,7 @@ class RandomStrategy(Strategy):
         keep = fresh & (step.u[0] < 0.5)
         return c.replace(count=c.count.at[state].add(keep.astype(jnp.int32)))
 
-    def scores(self, c, key):
+    def scores(self, c, key, policy):
         return random_scores(c.count, key, self.ctx.config.candidates)
 
 
@@ -196,7 +197,7 @@ class CrashStrategy(Strategy):
             ep_t=jnp.where(active, jnp.where(ended, 0, c.ep_t + 1), c.ep_t),
         )
 
-    def scores(self, c, key):
+    def scores(self, c, key, policy):
         ctx = self.ctx
         count = c.count if ctx.config.candidates == "multiset" else jnp.minimum(c.count, 1)
         return crash_scores(count, ctx.cells, ctx.env.track.grid.size, key)
@@ -220,7 +221,7 @@ class ValueStrategy(Strategy):
         quality = step.info["value"] - next_value
         return c.replace(qual=c.qual.at[state].max(jnp.where(fresh, quality, NEG)))
 
-    def scores(self, c, key):
+    def scores(self, c, key, policy):
         return c.qual
 
 
@@ -241,8 +242,37 @@ class NoveltyStrategy(Strategy):
         rnd = self.rnd.train(c.rnd, obs, step.active.astype(jnp.float32))
         return c.replace(qual=c.qual.at[state].max(jnp.where(fresh, novelty, NEG)), rnd=rnd)
 
-    def scores(self, c, key):
+    def scores(self, c, key, policy):
         return c.qual
+
+
+FRONTIER_POOL = 4  # candidates evaluated per pseudo state to select
+
+
+class FrontierStrategy(RandomStrategy):
+    """The project's strategy (issue 34, not the thesis's): pseudo states at the frontier
+    of competence, where reverse-curriculum methods put their starts (Florensa et al. 2017:
+    starts the policy succeeds from neither always nor never). C is the random strategy's
+    (each visited state kept with probability 1/2); at selection, a uniformly random pool
+    of ``FRONTIER_POOL`` x B of C's states (each state once) is evaluated with the stage's
+    own engine (E(J_s) under the current greedy policy) and scored E (1 - E): highest at
+    1/2, 0 where the policy surely reaches the goal from s or surely does not. Ties (many
+    states at 0 early on) go in the pool's random order, so with no state at the frontier
+    the selection is a uniform draw from C. The pool's evaluation costs FRONTIER_POOL times
+    a pseudo set's evaluation, once per U-stage."""
+
+    def __init__(self, ctx):
+        super().__init__(ctx)
+        budget = ctx.config.pseudo_capacity(len(ctx.env.track.free_cells))
+        self.pool = min(FRONTIER_POOL * budget, ctx.space.size)
+
+    def scores(self, c, key, policy):
+        k_walk, k_eval = jax.random.split(key)
+        order = jnp.where(c.count > 0, jax.random.uniform(k_walk, c.count.shape), NEG)
+        rank, pool = jax.lax.top_k(order, self.pool)  # a uniform draw of C's states
+        e = self.ctx.evaluator(policy, pool, k_eval)
+        score = e * (1 - e) + 1e-4 * rank  # the draw's order breaks ties
+        return jnp.full(c.count.shape, NEG).at[pool].set(jnp.where(jnp.isfinite(rank), score, NEG))
 
 
 STRATEGY_CLASSES = {
@@ -250,6 +280,7 @@ STRATEGY_CLASSES = {
     "crash": CrashStrategy,
     "value": ValueStrategy,
     "novelty": NoveltyStrategy,
+    "frontier": FrontierStrategy,
 }
 
 
@@ -296,8 +327,9 @@ class PseudoStates:
         fresh = step.active & (state >= 0) & ~self.ctx.original[jnp.maximum(state, 0)]
         return self.strategy.observe(c, step, jnp.maximum(state, 0), fresh)
 
-    def select(self, c: Candidates, p: PseudoSet, key) -> tuple[Candidates, PseudoSet]:
-        """P_{j+1} from the candidates, topped up from earlier sets, archived; C cleared.
+    def select(self, c: Candidates, p: PseudoSet, key, policy) -> tuple[Candidates, PseudoSet]:
+        """P_{j+1} from the candidates, topped up from earlier sets, archived; C cleared
+        (``policy``: the learner's greedy policy now, for the strategies that read it).
 
         The top-up (Algorithm 7 line 27: "add the B - |P_{j+1}| most qualified s in P_j,
         ..., P_0") takes the most qualified earlier states that are not in P_{j+1}, with no
@@ -305,7 +337,7 @@ class PseudoStates:
         set that the limit left short. So a topped-up state may share a cell with a new
         pick under the single-cell limit."""
         ctx = self.ctx
-        scores = self.strategy.scores(c, key)
+        scores = self.strategy.scores(c, key, policy)
         picked = select_states(
             scores, ctx.cells, ctx.features, ctx.config.limit, self.budget, ctx.env.track.shape
         )

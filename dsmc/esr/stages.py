@@ -18,7 +18,7 @@ from racetrack_jax.policy import TablePolicy
 
 METHODS = ("none", "eid", "epr", "eidp", "eprp")
 PROPERTIES = ("grp", "return")
-STRATEGIES = ("random", "crash", "value", "novelty")
+STRATEGIES = ("random", "crash", "value", "novelty", "frontier")
 LIMITS = ("single", "regions2", "regions3", "max")
 ENGINES = ("smc", "exact")
 MAX_EPISODES = 10**8  # the most episodes a stage schedule may name (the thesis's runs: 4 x 10^5)
@@ -34,7 +34,8 @@ class StageConfig:
     ``grp`` or ``return`` (subscripts G and R: E(J) is then the expected return rescaled
     from [crash reward, goal reward] to [0, 1]). ``B`` = None means |free cells| / 4;
     ``L``, ``eps`` and ``psi_min`` = None mean 100 / 500, 0.05 / 4 (G / R) and 0.2 / 0.4
-    (DQN / PPO). ``evaluation``: ``smc`` or ``exact``.
+    (DQN / PPO). ``evaluation``: ``smc`` or ``exact``. ``strategy``: the thesis's four,
+    or ``frontier``, the project's (``dsmc.esr.pseudo.FrontierStrategy``).
 
     Readings of the thesis where its text allows more than one (the defaults are the
     text's; the ``thesis-*`` presets run them):
