@@ -220,6 +220,7 @@ def read_rows(out: Path) -> list[dict]:
         if missing:
             raise ReportError(f"the summary of {row.get('agent', '?')} in {out} lacks {', '.join(missing)}")
     folder.write_table(rows)
+    folder.write_seed_table(list(grid.get("jobs", {})))
     rows = read_table(folder.table)  # the table's text form, as every reader of results.csv sees it
     for row in rows:
         for column in REQUIRED[3:]:

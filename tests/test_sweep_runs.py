@@ -379,3 +379,24 @@ def test_a_run_is_adopted_only_where_its_configuration_matches(tmp_path, finishe
     (out / job.slug / "config.json").unlink()  # files nobody can show to be of this config
     with pytest.raises(SweepError, match=r"holds a run's files but no config.json"):
         run_job(changed, out)
+
+
+def test_the_long_table_holds_each_seeds_curves(finished_tiny_run):
+    from experiments.sweep.folder import SweepFolder
+
+    out = finished_tiny_run.folder.parent
+    SweepFolder(out).write_seed_table([finished_tiny_run.job.slug])
+    rows = csv_rows(out / "results_seeds.csv")
+    curves = np.load(finished_tiny_run.folder / "curves.npz")
+    grp = [r for r in rows if r["metric"] == "initial_grp"]
+    assert {r["run"] for r in rows} == {finished_tiny_run.job.slug} and {r["seed"] for r in rows} == {
+        "0",
+        "1",
+    }
+    assert len(grp) == curves["snapshot_initial_grp"].size  # one row per snapshot and seed
+    for r in grp:
+        i = list(curves["snapshot_episode"]).index(int(r["episode"]))
+        assert float(r["value"]) == pytest.approx(curves["snapshot_initial_grp"][i, int(r["seed"])])
+    best = {s: max(float(r["value"]) for r in grp if r["seed"] == s) for s in ("0", "1")}
+    assert best == pytest.approx({str(k): v for k, v in finished_tiny_run.summary["best_by_seed"].items()})
+    assert {r["metric"] for r in rows} == {"initial_grp", "loss", "q_abs_max"}

@@ -189,4 +189,5 @@ def run_grid(args, jobs: list[Job], grid: dict) -> list[dict]:
     finally:  # the finished runs are in the table even when a later one fails
         rows = sweep.rows(order)
         sweep.write_table(rows)
+        sweep.write_seed_table(order)
     return rows

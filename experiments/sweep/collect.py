@@ -66,6 +66,7 @@ def collect(sources: list[Path], into: Path) -> list[str]:
         copied.append(slug)
     target.write_grid(grid)
     target.write_table(target.rows(list(grid["jobs"])))
+    target.write_seed_table(list(grid["jobs"]))
     return copied
 
 

@@ -68,6 +68,15 @@ def write_table(path: Path, rows: list[dict]) -> None:
     atomic_write_bytes(path, buffer.getvalue().encode())
 
 
+def write_records(path: Path, columns: list[str], records: list[list]) -> None:
+    """A CSV of ``columns`` and one line per record, written atomically."""
+    buffer = io.StringIO()
+    writer = csv.writer(buffer)
+    writer.writerow(columns)
+    writer.writerows(records)
+    atomic_write_bytes(path, buffer.getvalue().encode())
+
+
 def read_table(path: Path) -> list[dict]:
     with open(path, newline="") as f:
         return list(csv.DictReader(f))

@@ -3,6 +3,8 @@
 
     OUT/sweep.json                   the sweep's grid (``SweepFolder``)
     OUT/results.csv                  one row per finished run (pandas.read_csv reads it)
+    OUT/results_seeds.csv            long format, one row per run, seed, episode and metric
+                                     (each snapshot's initial GRP, each call's loss and max |Q|)
     OUT/.sweep.lock                  held by the sweep running on OUT
     OUT/RUN/config.json              the run's full configuration (``RunFolder``)
     OUT/RUN/log.txt                  progress lines
@@ -40,6 +42,7 @@ from experiments.sweep.files import (
     read_json,
     read_npz,
     to_host,
+    write_records,
     write_table,
 )
 
@@ -333,6 +336,32 @@ class SweepFolder:
 
     def write_table(self, rows: list[dict]) -> None:
         write_table(self.table, rows)
+
+    # the long table's metrics: (metric, its episodes' curve, its per-seed values' curve)
+    SEED_METRICS = (
+        ("initial_grp", "snapshot_episode", "snapshot_initial_grp"),
+        ("loss", "call_episode", "loss"),
+        ("q_abs_max", "call_episode", "q_abs_max"),
+    )
+
+    def write_seed_table(self, order: list[str]) -> None:
+        """``results_seeds.csv``: every finished run's per-seed curves in long format (run,
+        agent, map, noise, seed, episode, metric, value), for pandas; the seeds'
+        values of ``results.csv``'s summaries, which ``curves.npz`` holds as arrays."""
+        finished = set(self.finished())
+        records = []
+        for slug in [s for s in order if s in finished] + sorted(finished - set(order)):
+            run = self.run(slug)
+            row, curves = run.summary()["row"], run.read_curves() or {}
+            for metric, episodes, values in self.SEED_METRICS:
+                if episodes not in curves or values not in curves:
+                    continue
+                for i, episode in enumerate(curves[episodes]):
+                    for seed, value in enumerate(curves[values][i]):
+                        key = [slug, row["agent"], row["map"], row["noise"], seed, int(episode)]
+                        records.append([*key, metric, f"{float(value):.7g}"])
+        columns = ["run", "agent", "map", "noise", "seed", "episode", "metric", "value"]
+        write_records(self.path / "results_seeds.csv", columns, records)
 
 
 class FolderLock:
