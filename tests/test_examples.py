@@ -1,0 +1,27 @@
+"""The example scripts run as documented, and say what the committed results say."""
+
+import json
+import re
+import runpy
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_watch_best_policy_finds_the_committed_runs_initial_grp(tmp_path, capsys, monkeypatch):
+    png = tmp_path / "watch.png"
+    monkeypatch.setattr(sys, "argv", ["watch_best_policy.py", "--png", str(png)])
+    runpy.run_path(str(ROOT / "examples" / "watch_best_policy.py"), run_name="__main__")
+    out = capsys.readouterr().out
+    summary = json.loads(
+        (ROOT / "results/quick/EIDP-G_random_regions2__maze-small__0.1/summary.json").read_text()
+    )
+    row = summary["row"]
+    found = re.search(r"seed (\d+), episode (\d+): exact initial GRP ([0-9.]+)", out)
+    assert found, out
+    assert (int(found[1]), int(found[2])) == (row["best_seed"], row["best_episode"])
+    assert abs(float(found[3]) - row["initial_grp"]) < 1e-4  # the snapshot the summary scored
+    assert (
+        re.search(r"\d+ of 10 episodes from the start line reached the goal", out) and png.stat().st_size > 0
+    )
