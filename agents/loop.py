@@ -53,8 +53,10 @@ RECORDS = tuple(RECORD_DTYPES)
 class Learner(Protocol):
     """What the loop and the stages need of a learner (``agents.dqn.DQN``, ``agents.ppo.PPO``).
     ``act`` gets ``act_uniforms`` uniforms in [0, 1) and ``update`` ``update_words`` uint32
-    words instead of a key (``agents.sampling``)."""
+    words instead of a key (``agents.sampling``). Its state has ``considered`` (int32[H *
+    W]: the states its updates used, per cell; ESR's frontier log reads it)."""
 
+    config: Any  # its hyperparameters: ``cap_terminal`` (the value strategy reads it), ``gamma``
     update_every: int
     act_uniforms: int
     update_words: int

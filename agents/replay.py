@@ -18,7 +18,7 @@ the leaves' memory instead of as much again. Every inner node is recomputed from
 children on each write: the totals cannot drift.
 Why not flashbax's prioritised flat buffer (``python -m experiments.bench replay`` times
 both; docs/measurements.md): it is correct by its own rule (a new item gets the running
-maximum priority, tests/test_flashbax.py), but the thesis stores each new transition with a priority the caller computes (the TD
+maximum priority, as ``experiments.bench replay`` checks), but the thesis stores each new transition with a priority the caller computes (the TD
 error for DQNPR, the start region's evaluation for EPR), which costs flashbax a second
 priority write per step, and its flat buffer pairs consecutive adds into transitions (our
 start-anywhere episodes need explicit next states).

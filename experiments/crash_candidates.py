@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dsmc.esr import Run, seed_policy, stored_policy
-from experiments.sweep.errors import SweepError
+from experiments.sweep.errors import SweepError, command
 from experiments.sweep.folder import RunFolder
 from experiments.sweep.presets import job_from_record
 from racetrack_jax import CRASHED, GOAL_REACHED
@@ -79,6 +79,7 @@ def quantiles(values) -> str:
     return " / ".join(f"{v:.0f}" for v in np.percentile(values, [0, 10, 50]))
 
 
+@command
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(allow_abbrev=False, prog="python -m experiments.crash_candidates", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
@@ -90,29 +91,23 @@ def main(argv=None) -> int:
     parser.add_argument("--epsilon", type=float, default=0.05, help="exploration (default: the final)")
     parser.add_argument("--n", type=int, default=5, help="Algorithm 9's n (default 5, A.1's)")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
-    try:
-        for name, value in (("--psi", args.psi), ("--epsilon", args.epsilon)):
-            if not 0.0 <= value <= 1.0:  # NaN fails too
-                raise SweepError(f"{name} must lie in [0, 1], got {value}")
-        if not 1 <= args.episodes <= 1_000_000 or args.n < 1:
-            raise SweepError(
-                f"--episodes must lie in 1..1,000,000 and --n be at least 1, got {args.episodes}, {args.n}"
-            )
-        if not (args.folder / "config.json").is_file():
-            raise SweepError(f"{args.folder} has no config.json: not a run folder")
-        folder = RunFolder(args.folder.parent, args.folder.name)
-        job = job_from_record(folder.stored_config())
-        if not job.config.stage.restarts:
-            raise SweepError(f"{job.agent} (the run in {args.folder}) selects no pseudo initial states")
-        if not 0 <= args.seed < job.config.seeds:
-            raise SweepError(
-                f"--seed must lie in 0..{job.config.seeds - 1} (the run's seeds), got {args.seed}"
-            )
-        run = Run(job.config)
-        policy, pseudo, budget = snapshot(run, folder, args.episode, args.seed)
-    except SweepError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    for name, value in (("--psi", args.psi), ("--epsilon", args.epsilon)):
+        if not 0.0 <= value <= 1.0:  # NaN fails too
+            raise SweepError(f"{name} must lie in [0, 1], got {value}")
+    if not 1 <= args.episodes <= 1_000_000 or args.n < 1:
+        raise SweepError(
+            f"--episodes must lie in 1..1,000,000 and --n be at least 1, got {args.episodes}, {args.n}"
+        )
+    if not (args.folder / "config.json").is_file():
+        raise SweepError(f"{args.folder} has no config.json: not a run folder")
+    folder = RunFolder(args.folder.parent, args.folder.name)
+    job = job_from_record(folder.stored_config())
+    if not job.config.stage.restarts:
+        raise SweepError(f"{job.agent} (the run in {args.folder}) selects no pseudo initial states")
+    if not 0 <= args.seed < job.config.seeds:
+        raise SweepError(f"--seed must lie in 0..{job.config.seeds - 1} (the run's seeds), got {args.seed}")
+    run = Run(job.config)
+    policy, pseudo, budget = snapshot(run, folder, args.episode, args.seed)
     rng, n = np.random.default_rng(args.seed), args.episodes
     space, orig, distance = run.space, run.original_pos, run.env.track.goal_distance
     from_pseudo = rng.random(n) < args.psi

@@ -180,7 +180,7 @@ def results_row(agent, map_name, cfg, best: Score, g_grp, g_ret, optimal_initial
         "tied_snapshots": n_tied,
         "diverged_seeds": " ".join(str(s) for s in diverged_seeds),
         "collision": cfg.collision,
-        "per_refresh": bool(cfg.dqn.per_refresh) if cfg.learner == "dqnpr" else "",
+        "per_refresh": bool(cfg.dqn.per_refresh) if cfg.kind.replay == "td" else "",
         "useful_fraction": work[0] / max(work[1], 1),
         "mean_episode_length": work[0] / (cfg.episodes * cfg.seeds),  # environment steps per episode
     }

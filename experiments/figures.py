@@ -17,6 +17,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from experiments.sweep.errors import SweepError  # noqa: E402
 from racetrack_jax import Track  # noqa: E402
 from racetrack_jax.render import draw_heatmap, save_figure  # noqa: E402
 
@@ -60,7 +61,10 @@ def save(fig, folder: Path, name: str) -> str:
     """``fig`` as ``folder/name.png`` and ``.pdf`` (each written whole, then renamed); the
     PNG's path relative to the report."""
     for suffix in (".png", ".pdf"):
-        save_figure(fig, folder / f"{name}{suffix}", dpi=130, close=suffix == ".pdf")
+        try:
+            save_figure(fig, folder / f"{name}{suffix}", dpi=130, close=suffix == ".pdf")
+        except OSError as err:
+            raise SweepError(f"cannot write {folder / (name + suffix)}: {err.strerror or err}") from None
     return f"{folder.name}/{name}.png"
 
 

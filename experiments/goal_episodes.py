@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.sweep.errors import SweepError
+from experiments.sweep.errors import SweepError, command
 from experiments.sweep.files import atomic_write_json
 from experiments.sweep.folder import RunFolder
 from experiments.sweep.presets import job_from_record
@@ -73,22 +73,19 @@ def goal_episodes(folder: RunFolder) -> dict:
     }
 
 
+@command
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m experiments.goal_episodes", allow_abbrev=False)
     parser.add_argument("runs", type=Path, nargs="+", help="run folders with their call files")
     parser.add_argument("--json-dir", type=Path, help="write <run>.json into this folder")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
-    try:
-        if args.json_dir is not None and args.json_dir.exists() and not args.json_dir.is_dir():
-            raise SweepError(f"--json-dir {args.json_dir} is a file: name a folder")
-        records = []
-        for path in args.runs:
-            if not path.is_dir():
-                raise SweepError(f"{path} is not a folder")
-            records.append(goal_episodes(RunFolder(path.parent, path.name)))
-    except SweepError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    if args.json_dir is not None and args.json_dir.exists() and not args.json_dir.is_dir():
+        raise SweepError(f"--json-dir {args.json_dir} is a file: name a folder")
+    records = []
+    for path in args.runs:
+        if not path.is_dir():
+            raise SweepError(f"{path} is not a folder")
+        records.append(goal_episodes(RunFolder(path.parent, path.name)))
     for r in records:
         print(
             f"{r['agent']:<30} {r['map']:<14} seeds {r['seeds']}: goal episodes {r['goal']} "

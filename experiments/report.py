@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments import figures
-from experiments.sweep.errors import SweepError
+from experiments.sweep.errors import SweepError, command
 from experiments.sweep.files import atomic_write_bytes, read_table
 from experiments.sweep.folder import RunFolder, SweepFolder, run_slug
 from experiments.verdicts import seed_lines
@@ -184,7 +184,7 @@ def _heatmaps(out: Path, row: dict, folder: Path) -> list[str]:
     return names
 
 
-class ReportError(ValueError):
+class ReportError(SweepError):
     """A results folder the report cannot be built from; the message names the file."""
 
 
@@ -345,6 +345,7 @@ def build_report(out: Path) -> Path:
     return path
 
 
+@command
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
         allow_abbrev=False, prog="python -m experiments.report", description=__doc__.split("\n\n")[0]
@@ -356,11 +357,7 @@ def main(argv=None) -> int:
         help="a sweep's results folder (its run folders' summaries; results.csv is written anew from them)",
     )
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
-    try:
-        print(build_report(args.out))
-    except ReportError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    print(build_report(args.out))
     return 0
 
 

@@ -33,7 +33,7 @@ import numpy as np
 
 import dsmc
 from dsmc.esr import Run, seed_policy, stored_policy
-from experiments.sweep.errors import SweepError
+from experiments.sweep.errors import SweepError, command
 from experiments.sweep.files import atomic_write_json
 from experiments.sweep.folder import RunFolder
 from experiments.sweep.presets import job_from_record
@@ -121,6 +121,7 @@ def measure(run: Run, folder: RunFolder, runs: int, resamples: int, seed: int) -
     return record
 
 
+@command
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(allow_abbrev=False, prog="python -m experiments.selection_bias", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
@@ -131,23 +132,26 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, help="write the record here too")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    if args.resamples < 1:
+        raise SweepError(f"--resamples must be at least 1, got {args.resamples}")
     try:
-        if args.resamples < 1:
-            raise SweepError(f"--resamples must be at least 1, got {args.resamples}")
         runs = dsmc.sample_size(args.eps, args.kappa)
-        folder = RunFolder(args.folder.parent, args.folder.name)
-        stored = folder.stored_config()
-        if stored is None:
-            raise SweepError(f"{args.folder} holds no config.json: point it at a run's folder")
-        config = job_from_record(stored).config
-        if config.stage.prop != "grp":
-            raise SweepError(
-                f"{args.folder.name} picks its best snapshot by initial return: this measures GRP runs"
-            )
-        record = measure(Run(config), folder, runs, args.resamples, args.seed)
-    except (SweepError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    except ValueError as err:
+        raise SweepError(f"--eps {args.eps} --kappa {args.kappa}: {err}") from None
+    folder = RunFolder(args.folder.parent, args.folder.name)
+    stored = folder.stored_config()
+    if stored is None:
+        raise SweepError(f"{args.folder} holds no config.json: point it at a run's folder")
+    config = job_from_record(stored).config
+    if config.stage.prop != "grp":
+        raise SweepError(
+            f"{args.folder.name} picks its best snapshot by initial return: this measures GRP runs"
+        )
+    try:
+        run = Run(config)
+    except ValueError as err:  # a stored config this version cannot build (the library's check)
+        raise SweepError(f"{args.folder}: {err}") from None
+    record = measure(run, folder, runs, args.resamples, args.seed)
     record = {"run": args.folder.name, "eps": args.eps, "kappa": args.kappa, **record}
     print(json.dumps(record, indent=1))
     if args.json is not None:

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 import dsmc
-from experiments.sweep.errors import SweepError
+from experiments.sweep.errors import SweepError, command
 from experiments.sweep.files import atomic_write_json
 from experiments.sweep.folder import SweepFolder
 from experiments.sweep.presets import job_from_record
@@ -63,21 +63,18 @@ def start_cell_values(folder: SweepFolder, map_name: str | None = None) -> list[
     return rows
 
 
+@command
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m experiments.start_cells", allow_abbrev=False)
     parser.add_argument("folder", type=Path, help="a results folder (holding run folders)")
     parser.add_argument("--map", help="only the runs of this map")
     parser.add_argument("--json", type=Path, help="write the rows to this file")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
-    try:
-        if not args.folder.is_dir():
-            raise SweepError(f"{args.folder} is not a folder")
-        if args.json is not None and args.json.is_dir():
-            raise SweepError(f"--json {args.json} is a folder: name a file")
-        rows = start_cell_values(SweepFolder(args.folder), args.map)
-    except SweepError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    if not args.folder.is_dir():
+        raise SweepError(f"{args.folder} is not a folder")
+    if args.json is not None and args.json.is_dir():
+        raise SweepError(f"--json {args.json} is a folder: name a file")
+    rows = start_cell_values(SweepFolder(args.folder), args.map)
     for r in rows:
         cells = " ".join(f"{g:.3f}" for g in r["grp"])
         best = " ".join(f"{g:.3f}" for g in r["optimal"])

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dsmc.esr import Run
-from experiments.sweep.errors import SweepError
+from experiments.sweep.errors import SweepError, command
 from experiments.sweep.folder import RunFolder
 from experiments.sweep.presets import job_from_record
 from racetrack_jax import OUTCOME_NAMES, Racetrack
@@ -77,6 +77,7 @@ def _cell(text: str) -> tuple[int, int]:
     return row, col
 
 
+@command
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m experiments.watch", allow_abbrev=False,
                                      description=__doc__.split("\n\n")[0])  # fmt: skip
@@ -88,29 +89,25 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--png", type=Path, help="draw the trajectories into this file (.png or .pdf)")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
-    try:
-        if not 1 <= args.episodes <= 1000:
-            raise SweepError(f"--episodes must lie in 1..1000, got {args.episodes}")
-        if not 0 <= args.key < 2**31:
-            raise SweepError(f"--key must lie in 0..2**31-1, got {args.key}")
-        if args.png is not None and (args.png.suffix not in (".png", ".pdf") or args.png.is_dir()):
-            raise SweepError(f"--png {args.png}: name a .png or .pdf file")
-        run, policy, snapshot = load_policy(args.run)
-        env, params = run.env, run.env_params.replace(random_start=False)
-        key_starts, key_noise = jax.random.split(jax.random.key(args.key))
-        if args.start is None:
-            cells = env.track.start_cells
-            pos = cells[np.asarray(jax.random.randint(key_starts, (args.episodes,), 0, len(cells)))]
-        else:
-            try:
-                env.check_states(np.asarray([args.start]), np.zeros((1, 2), int))
-            except ValueError as err:
-                raise SweepError(f"--start {args.start[0]},{args.start[1]}: {err}") from None
-            pos = np.repeat(np.asarray([args.start]), args.episodes, 0)
-        episodes = play(env, params, policy, pos, key_noise)
-    except SweepError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    if not 1 <= args.episodes <= 1000:
+        raise SweepError(f"--episodes must lie in 1..1000, got {args.episodes}")
+    if not 0 <= args.key < 2**31:
+        raise SweepError(f"--key must lie in 0..2**31-1, got {args.key}")
+    if args.png is not None and (args.png.suffix not in (".png", ".pdf") or args.png.is_dir()):
+        raise SweepError(f"--png {args.png}: name a .png or .pdf file")
+    run, policy, snapshot = load_policy(args.run)
+    env, params = run.env, run.env_params.replace(random_start=False)
+    key_starts, key_noise = jax.random.split(jax.random.key(args.key))
+    if args.start is None:
+        cells = env.track.start_cells
+        pos = cells[np.asarray(jax.random.randint(key_starts, (args.episodes,), 0, len(cells)))]
+    else:
+        try:
+            env.check_states(np.asarray([args.start]), np.zeros((1, 2), int))
+        except ValueError as err:
+            raise SweepError(f"--start {args.start[0]},{args.start[1]}: {err}") from None
+        pos = np.repeat(np.asarray([args.start]), args.episodes, 0)
+    episodes = play(env, params, policy, pos, key_noise)
     print(f"{args.run.name}: the snapshot of seed {snapshot['seed']} at episode {snapshot['episode']}")
     for n in range(args.episodes):
         start = tuple(int(x) for x in episodes["path"][n, 0])

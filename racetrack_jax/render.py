@@ -103,10 +103,15 @@ def save_figure(ax, path: str | Path, dpi: int = 150, close: bool = True) -> Pat
     """Save the figure of ``ax`` (axes or a figure itself; PNG or PDF by suffix) atomically,
     and close it unless ``close`` is False (to save it again in another format)."""
     path, figure = Path(path), ax.figure  # a Figure's .figure is itself
-    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")  # two processes never share one
-    figure.savefig(tmp, dpi=dpi, bbox_inches="tight")
-    if close:
-        plt.close(figure)
-    tmp.replace(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        figure.savefig(tmp, dpi=dpi, bbox_inches="tight")
+        tmp.replace(path)
+    except OSError:  # a full disk, say: no half-written temporary file stays behind
+        tmp.unlink(missing_ok=True)
+        raise
+    finally:
+        if close:
+            plt.close(figure)
     return path

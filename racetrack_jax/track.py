@@ -20,6 +20,7 @@ import numpy as np
 
 FREE, START, GOAL, WALL = 0, 1, 2, 3
 _CELL_CODES = {".": FREE, "i": FREE, "s": START, "g": GOAL, "x": WALL}
+_CODE_BYTES = str.maketrans({char: chr(code) for char, code in _CELL_CODES.items()})  # a row at C speed
 
 # Wall-distance directions, racetrackgym's order (Map.calculate_wall_distances).
 WALL_DIRECTIONS = np.array(
@@ -214,10 +215,11 @@ def parse_track_text(text: str, *, source: str = "<string>") -> np.ndarray:
             raise TrackError(
                 f"{source}:{line_no}:{min(len(row), width) + 1}: row has {len(row)} cells, header says {width}"
             )
-        for c, char in enumerate(row):
-            if char not in _CELL_CODES:
-                raise TrackError(f"{source}:{line_no}:{c + 1}: unknown cell character {char!r}")
-            grid[r, c] = _CELL_CODES[char]
+        unknown = set(row) - _CELL_CODES.keys()
+        if unknown:
+            c = min(row.index(char) for char in unknown)
+            raise TrackError(f"{source}:{line_no}:{c + 1}: unknown cell character {row[c]!r}")
+        grid[r] = np.frombuffer(row.translate(_CODE_BYTES).encode("ascii"), np.int8)
     if not (grid == START).any():
         raise TrackError(f"{source}: no start cell ('s')")
     if not (grid == GOAL).any():
@@ -238,18 +240,44 @@ def compute_features(grid: np.ndarray) -> np.ndarray:
     wall = np.pad(grid == WALL, 1, constant_values=True)  # off-map counts as wall
     for k, (dr, dc) in enumerate(WALL_DIRECTIONS):
         features[..., k] = _ray_lengths(wall, int(dr), int(dc))
-    best = np.full((height, width), height + width + 2)
-    for goal_r, goal_c in np.argwhere(grid == GOAL):  # row-major; strict '<' keeps the first
-        dr, dc = goal_r - rows, goal_c - cols
-        manhattan = np.abs(dr) + np.abs(dc)
-        closer = manhattan < best
-        best = np.where(closer, manhattan, best)
-        features[..., 8] = np.where(closer, dr, features[..., 8])
-        features[..., 9] = np.where(closer, dc, features[..., 9])
-    features[..., 10] = best
+    distance, goal_r, goal_c = _nearest_goal(grid)
+    features[..., 8], features[..., 9], features[..., 10] = goal_r - rows, goal_c - cols, distance
     terminal = (grid == GOAL) | (grid == WALL)
     features[terminal] = 0
     return features
+
+
+def _nearest_goal(grid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(distance, goal row, goal column) per cell of the Manhattan-nearest goal cell, the
+    first in row-major order on ties (racetrackgym's loop over the goals keeps the first),
+    in O(H W) instead of a pass per goal: the L1 transform is separable, so a sweep each
+    way along every row finds each row's nearest goal, and a sweep each way down the
+    columns the nearest over the rows. A candidate is one int64 key, distance * H W +
+    goal row * W + goal column, so a minimum of keys is the nearest goal and its row-major
+    tie-break at once, and a step further adds H W."""
+    height, width = grid.shape
+    n = height * width
+    goal = grid == GOAL
+    none = np.iinfo(np.int64).max // 4  # no goal (yet) in this direction
+    row_key = np.full((height, width), none, np.int64)  # per row: |c - gc| * n + gc
+    left = np.full(height, none, np.int64)
+    for c in range(width):
+        left = np.where(goal[:, c], c, left)
+        row_key[:, c] = np.where(left < none, (c - left) * n + left, none)
+    right = np.full(height, none, np.int64)
+    for c in range(width - 1, -1, -1):
+        right = np.where(goal[:, c], c, right)
+        row_key[:, c] = np.minimum(row_key[:, c], np.where(right < none, (right - c) * n + right, none))
+    rows = np.arange(height)[:, None]
+    key = np.where(row_key < none, (row_key // n) * n + rows * width + row_key % n, none)
+    best = key.copy()
+    for r in range(1, height):  # goals in the rows above, one step more per row
+        best[r] = np.minimum(best[r], np.where(best[r - 1] < none, best[r - 1] + n, none))
+    below = key[-1].copy()
+    for r in range(height - 2, -1, -1):  # goals in the rows below
+        below = np.minimum(key[r], np.where(below < none, below + n, none))
+        best[r] = np.minimum(best[r], below)
+    return best // n, (best % n) // width, best % width
 
 
 def _ray_lengths(wall: np.ndarray, dr: int, dc: int) -> np.ndarray:

@@ -238,3 +238,30 @@ def test_run_files_of_the_wrong_shape_and_paths_in_the_way_are_named(tmp_path, f
     (source / "report.md").mkdir()
     code, err = _cli(report.main, str(source))
     assert code == 2 and "report.md is in the way: the report writes it as a file" in err
+
+
+def test_a_full_disk_leaves_the_old_file_and_no_temporary_one(tmp_path, monkeypatch):
+    import errno
+    import json
+    import os
+
+    import matplotlib.pyplot as plt
+
+    from experiments import figures
+    from experiments.sweep import files
+
+    target = tmp_path / "summary.json"
+    files.atomic_write_json(target, {"old": 1})
+
+    def full(_):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", full)
+    with pytest.raises(SweepError, match=r"cannot write .*summary.json: No space left on device"):
+        files.atomic_write_json(target, {"new": 2})
+    assert json.loads(target.read_text()) == {"old": 1} and sorted(tmp_path.iterdir()) == [target]
+    monkeypatch.undo()
+    monkeypatch.setattr(plt.Figure, "savefig", lambda self, path, **kw: full(path))
+    with pytest.raises(SweepError, match=r"cannot write .*curves.png: No space left on device"):
+        figures.save(plt.figure(), tmp_path / "figures", "curves")
+    assert list((tmp_path / "figures").iterdir()) == []

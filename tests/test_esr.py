@@ -51,7 +51,7 @@ def test_schedule_first_evaluation_after_w_then_every_l_and_selection_every_u():
     np.testing.assert_array_equal(np.asarray(final.hook_state.pseudo.sets), 3)
     np.testing.assert_array_equal(np.asarray(final.episodes), 1400)
     # the stage counts (what the cost estimate charges) are the stages this schedule runs
-    assert run.config.stage_counts() == (np.isfinite(psi[:, 0]).sum(), len(selected))
+    assert run.config.schedule.counts() == (np.isfinite(psi[:, 0]).sum(), len(selected))
 
 
 def test_eidp_pseudo_start_share_follows_psi():
@@ -98,7 +98,7 @@ def test_pseudo_states_spread_from_a_far_start():
 
 
 def test_reproducible_and_seeds_differ():
-    run = _run(episodes=400, method="eid")
+    run = _run(episodes=200, method="eid")  # the config of the whole-run test: one compiled program
     (_, a), (_, b) = _execute(run, 3), _execute(run, 3)
     for ra, rb in zip(a, b, strict=True):
         jax.tree.map(np.testing.assert_array_equal, (ra.records, ra.params), (rb.records, rb.params))
@@ -220,7 +220,7 @@ def test_a_seed_done_with_the_run_leaves_the_batch_and_the_others_go_on_alike(mo
     is then every step taken, and each seed's run is the one it has in the full batch."""
     from dsmc.esr import driver
 
-    run = _run(episodes=300, seeds=3, method="none")
+    run = _run(episodes=200, seeds=3, method="none")  # the independence test's: its programs
     full_state, full = _execute(run)
     monkeypatch.setattr(driver, "LEAVE_AFTER", 0)
     rows_seen = []
@@ -236,3 +236,9 @@ def test_a_seed_done_with_the_run_leaves_the_batch_and_the_others_go_on_alike(mo
     jax.tree.map(
         np.testing.assert_array_equal, full_state.learner.params, run.all_seeds(state).learner.params
     )
+
+
+def test_a_plain_run_has_its_state_space_too():
+    plain, staged = _run(method="none"), _run(method="eid")
+    assert plain.hooks is None and plain.space.size == staged.space.size > 0
+    np.testing.assert_array_equal(plain.space.pos, staged.space.pos)

@@ -71,11 +71,16 @@ def test_impossible_configs_are_rejected(kwargs, message):
 def test_defaults_follow_appendix_a():
     g = StageConfig(method="eidp", strategy="crash", limit="max")
     r = StageConfig(method="eidp", prop="return", strategy="crash", limit="max")
-    assert (g.W, g.block, g.U, g.error, g.kappa, g.eps_p, g.crash_n, g.psi_floor("dqn"), g.psi_max) == (
-        10_000, 100, 10_000, 0.05, 0.05, 0.2, 5, 0.2, 0.2,
+    assert (g.W, g.block, g.U, g.error, g.kappa, g.eps_p, g.crash_n, g.psi_max) == (
+        10_000, 100, 10_000, 0.05, 0.05, 0.2, 5, 0.2,
     )  # fmt: skip
     assert (r.block, r.error) == (500, 4.0)
-    assert StageConfig(method="eidp", strategy="value", limit="single").psi_floor("ppo") == 0.4
+    from dsmc.esr import RunConfig
+
+    psi = lambda learner, **stage: RunConfig(learner=learner, stage=StageConfig(**stage)).psi_min
+    assert (psi("dqn"), psi("dqnpr"), psi("ppo"), psi("ppo", psi_min=0.3)) == (0.2, 0.2, 0.4, 0.3)
+    with pytest.raises(ValueError, match="psi_min"):  # PPO's floor 0.4 leaves room for psi_max 0.6 at most
+        RunConfig(learner="ppo", stage=StageConfig(psi_max=0.7))
     assert g.pseudo_capacity(606) == 151
 
 
@@ -300,3 +305,34 @@ def test_frontier_scores_the_walks_first_candidates_by_their_evaluation():
     for key in range(5):
         scores = np.asarray(strategy(1).scores(c, jax.random.key(key), None))
         assert np.isfinite(scores).sum() == FRONTIER_POOL and np.isneginf(scores[6:]).all()
+
+
+@pytest.mark.parametrize(
+    "episodes, W, L, U, restarts",
+    [
+        (1400, 200, 100, 400, True),
+        (1000, 0, 100, 200, True),
+        (600, 100, 100, 100, False),
+        (500, 500, 100, 300, True),
+    ],
+)
+def test_the_schedule_counts_what_its_stage_points_run_and_its_calls_hand_out(episodes, W, L, U, restarts):
+    from dsmc.esr.schedule import Schedule
+
+    schedule = Schedule(episodes=episodes, W=W, L=L, U=U, staged=True, restarts=restarts)
+    points = range(
+        0 if W == 0 else L, episodes + 1, L
+    )  # the boundaries a seed passes (e = 0: before training)
+    n_l = sum(bool(schedule.is_l_stage(e)) for e in points)
+    u_points = [e for e in points if schedule.is_u_stage(e)]
+    assert schedule.counts() == (n_l, len(u_points)) and u_points == schedule.selections
+    assert all(schedule.selection_index(e) == j for j, e in enumerate(u_points))
+    assert len(schedule.selections) < schedule.n_sets and schedule.n_blocks == episodes // L + 1
+    ends = schedule.call_ends(snapshot_every=300)
+    assert ends[-1] == episodes and set(schedule.selections[1:]) <= set(ends) and (W == 0 or W in ends)
+    handed = [
+        j
+        for start, end in zip([0, *ends[:-1]], ends, strict=True)
+        for j in schedule.selections_in(start, end)
+    ]
+    assert handed == list(range(len(schedule.selections)))  # each selection in exactly one call

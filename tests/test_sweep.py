@@ -26,7 +26,7 @@ def test_presets_expand_to_the_thesis_grids():
     staged = [j for j in r if j.config.stage.staged]
     assert {j.config.stage.block for j in staged} == {500} and {j.config.stage.error for j in staged} == {4.0}
     ppo = build_jobs(load_preset("thesis-ppo"))
-    assert len(ppo) == 3 * (4 + 64) and {j.config.stage.psi_floor(j.config.learner) for j in ppo} == {0.4}
+    assert len(ppo) == 3 * (4 + 64) and {j.config.psi_min for j in ppo} == {0.4}
     es = build_jobs(load_preset("es"))
     assert all(j.config.random_start for j in es) and {j.config.stage.method for j in es} == {
         "none",
@@ -241,6 +241,8 @@ def test_config_changes_name_each_setting_and_ignore_what_a_run_does_not_read():
     assert config_changes(plain, other) == []
     other["stage"]["prop"] = "return"  # the final evaluation's metric
     assert config_changes(plain, other) == ["stage.prop: 'grp' -> 'return'"]
+    placed = json.loads(json.dumps(record)) | {"shard_seeds": True}  # where the seeds run, not what
+    assert config_changes(record, placed) == []
 
 
 def test_the_estimate_takes_its_episode_length_from_finished_runs(tmp_path):
@@ -322,3 +324,21 @@ def test_run_folders_are_told_apart_by_map_file_noise_and_length(tmp_path):
     preset.write_text(text[:start] + both + "\n" + text[end:])
     slugs = {job.slug for job in build_jobs(load_preset(str(preset)))}
     assert len(slugs) == 4  # 2 agents x 2 maps, each in a folder of its own
+
+
+def test_a_track_file_is_kept_by_its_absolute_path(tmp_path, monkeypatch):
+    import shutil
+
+    from racetrack_jax import load_track, shipped_maps
+
+    (tmp_path / "rel").mkdir()
+    shutil.copyfile(shipped_maps()["barto-small"], tmp_path / "rel" / "foo.track")
+    preset = tmp_path / "p.toml"
+    text = TINY.read_text().replace('name = "barto-small"', 'name = "rel/foo.track"')
+    preset.write_text(text.replace('limit = "single"', 'limit = "single"\nmaps = ["rel/foo.track"]'))
+    monkeypatch.chdir(tmp_path)
+    jobs = build_jobs(load_preset(str(preset)))
+    assert len(jobs) == 2 and {j.map for j in jobs} == {str(tmp_path / "rel" / "foo.track")}
+    monkeypatch.chdir(tmp_path / "rel")  # the run's config.json names a file found from anywhere
+    assert load_track(jobs[0].config.map).digest == load_track("barto-small").digest
+    assert {j.map for j in build_jobs(load_preset("quick"))} == {"maze-small"}  # a shipped map keeps its name

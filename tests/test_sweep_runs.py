@@ -88,10 +88,8 @@ def test_ray_executor_on_a_local_cluster(tmp_path):
         for run in out.glob("*/summary.json"):  # each run executed in a Ray worker process
             process = json.loads(run.read_text())["process"]
             assert process["ray_node"] and process["ray_worker"] and process["pid"] != os.getpid()
-        again = sweep_process(*on_ray)
-        assert again.returncode == 0 and csv_rows(out / "results.csv") == rows  # finished runs are skipped
-        # (--jobs 2, runs in local worker processes: the SIGKILL test kills one, resumes it, and
-        # gets --jobs 1's table)
+        # (skipping finished runs is the runner's, whatever the executor: the SIGKILL test; --jobs
+        # 2, runs in local worker processes: it kills one, resumes it, and gets --jobs 1's table)
     finally:
         ray.shutdown()
 
@@ -289,9 +287,12 @@ def test_missing_call_files_are_found_at_resume(tmp_path, finished_tiny_run):
 def test_ctrl_c_stops_with_one_line(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     out = tmp_path / "interrupted"
+    # Ctrl-C as a terminal delivers it, whatever this worker process inherited (a test
+    # runner's worker may ignore SIGINT, and a child inherits that)
     proc = subprocess.Popen(
         [sys.executable, "-m", "experiments.sweep", "--preset", str(TINY), "--no-report", "--out", str(out)],
         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )  # fmt: skip
     deadline = time.time() + 300
     while time.time() < deadline and not list(out.glob("DQN*/call-0000.npz")):

@@ -97,3 +97,24 @@ def test_a_header_of_other_digits_or_too_many_cells_is_a_track_error():
         parse_track_text("dim: ² 3\nxxx\n")
     with pytest.raises(TrackError, match="more than the"):
         parse_track_text("dim: 100000 100000\n")
+
+
+def test_the_nearest_goal_is_racetrackgyms_first_nearest_on_any_grid():
+    """The separable transform against racetrackgym's rule written out: a pass per goal in
+    row-major order, a goal replacing the best only when strictly nearer."""
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        height, width = rng.integers(1, 13, 2)
+        grid = rng.choice([0, 1, 2, 3], (height, width), p=[0.5, 0.1, 0.2, 0.2]).astype(np.int8)
+        grid[rng.integers(height), rng.integers(width)] = GOAL
+        rows, cols = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
+        best, dr, dc = np.full((height, width), 10**6), np.zeros_like(rows), np.zeros_like(rows)
+        for goal_r, goal_c in np.argwhere(grid == GOAL):
+            manhattan = np.abs(goal_r - rows) + np.abs(goal_c - cols)
+            closer = manhattan < best
+            best = np.where(closer, manhattan, best)
+            dr, dc = np.where(closer, goal_r - rows, dr), np.where(closer, goal_c - cols, dc)
+        live = (grid != GOAL) & (grid != 3)
+        features = compute_features(grid)
+        np.testing.assert_array_equal(features[..., 8:][live], np.stack([dr, dc, best], -1)[live])
+        assert (features[~live] == 0).all()

@@ -5,18 +5,41 @@ replay a method needs, the replay's memory)."""
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
 import numpy as np
 
 from agents.dqn import DQN, DQNConfig
-from agents.ppo import PPOConfig
+from agents.ppo import PPO, PPOConfig
+from dsmc.esr.schedule import Schedule
 from dsmc.esr.stages import MAX_EPISODES, StageConfig
 from racetrack_jax import COLLISION_RULES, EnvParams, Racetrack, load_track
 from racetrack_jax.env import MAX_STEPS
 from racetrack_jax.fields import INT32_MAX, Choice, Flag, Instance, Number, Text, check_fields
 
-LEARNERS = ("dqn", "dqnpr", "ppo")
 DIVERGENCE_ACTIONS = ("stop", "mark")
+
+
+@dataclasses.dataclass(frozen=True)
+class LearnerKind:
+    """What a run's ``learner`` name means, in one place: ``section``, the RunConfig field
+    of its hyperparameters (``dqn`` or ``ppo``); ``replay``, the DQN replay it stores into
+    where no method sets region priorities (None: on-policy, no replay, so no EPR); ``psi_min``,
+    its psi floor unless the stage sets one (Appendix A.1: 0.2 for DQN, 0.4 for PPO); and
+    ``build(env, env_params, hyperparameters, episodes)``, the learner (``agents.loop.Learner``)."""
+
+    section: str
+    replay: str | None
+    psi_min: float
+    build: Callable
+
+
+LEARNER_KINDS = {
+    "dqn": LearnerKind(section="dqn", replay="uniform", psi_min=0.2, build=DQN),
+    "dqnpr": LearnerKind(section="dqn", replay="td", psi_min=0.2, build=DQN),
+    "ppo": LearnerKind(section="ppo", replay=None, psi_min=0.4, build=PPO),
+}
+LEARNERS = tuple(LEARNER_KINDS)
 
 
 MAX_SEEDS = 1024  # seeds of one run (one vmapped batch)
@@ -41,11 +64,10 @@ RUN_FIELDS = {
 }
 
 
-def replay_mode(learner: str, stage: StageConfig) -> str:
-    """The DQN replay a (learner, method) needs: EPR's region priorities, DQNPR's TD ones."""
-    if stage.needs_region_priorities:
-        return "region"
-    return "td" if learner == "dqnpr" else "uniform"
+def replay_mode(learner: str, stage: StageConfig) -> str | None:
+    """The replay a (learner, method) needs: EPR's region priorities, else the learner's
+    own (DQNPR's TD priorities, DQN's uniform draws; None for PPO)."""
+    return "region" if stage.needs_region_priorities else LEARNER_KINDS[learner].replay
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,16 +106,20 @@ class RunConfig:
                 "penalize_standing_still changes the returns, which R stages rescale from [crash, goal] "
                 "reward: use it with prop = 'grp' or without stages"
             )
-        if stage.needs_region_priorities and self.learner == "ppo":
-            raise ValueError(f"{stage.method} needs a replay buffer: use it with dqn or dqnpr, not ppo")
+        kind = self.kind
+        if stage.needs_region_priorities and kind.replay is None:
+            with_replay = ", ".join(n for n, k in LEARNER_KINDS.items() if k.replay is not None)
+            raise ValueError(
+                f"{stage.method} needs a replay buffer: use it with {with_replay}, not {self.learner}"
+            )
         wanted = replay_mode(self.learner, stage)
-        if self.learner != "ppo" and self.dqn.replay not in (None, wanted):
+        if kind.section == "dqn" and self.dqn.replay not in (None, wanted):
             raise ValueError(
                 f"learner {self.learner!r} with method {stage.method!r} needs replay {wanted!r}, "
                 f"not {self.dqn.replay!r} (leave it unset)"
             )
-        if self.stage.psi_floor(self.learner) > 1 - stage.psi_max:
-            raise ValueError(f"psi_min ({stage.psi_floor(self.learner)}) must be at most 1 - psi_max")
+        if self.psi_min > 1 - stage.psi_max:
+            raise ValueError(f"psi_min ({self.psi_min}) must be at most 1 - psi_max")
         block = stage.block
         if self.episodes % block:
             raise ValueError(f"episodes ({self.episodes}) must be a multiple of L ({block})")
@@ -110,7 +136,7 @@ class RunConfig:
     def env_params(self) -> EnvParams:
         """The task's parameters; the discount is the learner's gamma, so that training, the
         records and DSMC's returns use one discount."""
-        gamma = self.ppo.gamma if self.learner == "ppo" else self.dqn.gamma
+        gamma = self.learner_config.gamma
         return EnvParams(
             noise_prob=self.noise,
             max_steps=self.max_steps,
@@ -120,16 +146,18 @@ class RunConfig:
             penalize_standing_still=self.penalize_standing_still,
         )
 
-    def stage_counts(self) -> tuple[int, int]:
-        """(L-stages, U-stages) one seed runs (``dsmc.esr.hooks.ESRHooks.on_boundary``'s
-        schedule): the L-stage at every e = W + bL <= episodes, the U-stage at every W + jU <
-        episodes; (0, 0) without stages."""
+    @property
+    def schedule(self) -> Schedule:
+        """The W / L / U schedule of the run's stages (``dsmc.esr.schedule``)."""
         stage = self.stage
-        if not stage.staged or self.episodes < stage.W:
-            return 0, 0
-        n_l = (self.episodes - stage.W) // stage.block + 1
-        n_u = -(-(self.episodes - stage.W) // stage.U) if stage.restarts else 0
-        return n_l, n_u
+        return Schedule(
+            episodes=self.episodes,
+            W=stage.W,
+            L=stage.block,
+            U=stage.U,
+            staged=stage.staged,
+            restarts=stage.restarts,
+        )
 
     def original_cells(self, track) -> np.ndarray:
         """The cells of the original initial states I, at rest (int32[n, 2]): every free
@@ -137,16 +165,32 @@ class RunConfig:
         return track.free_cells if self.random_start else track.start_cells
 
     @property
-    def dqn_config(self) -> DQNConfig:
+    def kind(self) -> LearnerKind:
+        return LEARNER_KINDS[self.learner]
+
+    @property
+    def learner_config(self) -> DQNConfig | PPOConfig:
+        """The learner's hyperparameters (its section), a DQN's with the replay its method needs."""
+        if self.kind.section == "ppo":
+            return self.ppo
         return dataclasses.replace(self.dqn, replay=replay_mode(self.learner, self.stage))
+
+    @property
+    def psi_min(self) -> float:
+        """psi's floor: the stage's, else the learner's default (Appendix A.1)."""
+        return self.stage.psi_floor(self.kind.psi_min)
+
+    def build_learner(self, env: Racetrack, env_params: EnvParams):
+        """The run's learner (``agents.loop.Learner``)."""
+        return self.kind.build(env, env_params, self.learner_config, self.episodes)
 
 
 def replay_memory(config: RunConfig) -> float:
     """Bytes of replay memory of a whole run (every seed), without building the run."""
-    if config.learner == "ppo":
+    if config.kind.replay is None:
         return 0.0
     env = Racetrack(load_track(config.map))
-    return config.seeds * DQN(env, config.env_params, config.dqn_config, config.episodes).replay_bytes
+    return config.seeds * config.build_learner(env, config.env_params).replay_bytes
 
 
 def records_memory(config: RunConfig) -> float:

@@ -17,8 +17,6 @@ from flax import struct
 
 import dsmc
 from agents import loop
-from agents.dqn import DQN
-from agents.ppo import PPO
 from agents.starts import uniform_starts
 from dsmc.esr.config import RunConfig
 from dsmc.esr.hooks import ESRHooks
@@ -117,10 +115,7 @@ class Run:
         self.config = cfg = config
         self.env = Racetrack(load_track(cfg.map))
         self.env_params = cfg.env_params
-        if cfg.learner == "ppo":
-            self.learner = PPO(self.env, self.env_params, cfg.ppo, cfg.episodes)
-        else:
-            self.learner = DQN(self.env, self.env_params, cfg.dqn_config, cfg.episodes)
+        self.learner = cfg.build_learner(self.env, self.env_params)
         self.staged = cfg.stage.staged
         self.hooks = ESRHooks(cfg, self.env, self.env_params, self.learner) if self.staged else None
         track = self.env.track
@@ -128,6 +123,7 @@ class Run:
         self.n_orig = len(self.original_pos)
         self.block = cfg.stage.block
         self.restarts = self.staged and cfg.stage.restarts
+        self.schedule = cfg.schedule
         self.spec = loop.Spec(
             env=self.env,
             params=self.env_params,
@@ -145,10 +141,15 @@ class Run:
             jax.vmap(lambda ls: (self.learner.diagnostics(ls), self.learner.policy(ls).params))
         )
 
-    @property
+    @functools.cached_property
     def space(self) -> dsmc.StateSpace:
-        """The exact state space of a staged run (ESR's tables live on it)."""
-        return self.hooks.space
+        """The run's exact state space: a staged run's is its hooks' (ESR's tables live on
+        it); a plain run builds it when asked."""
+        return (
+            self.hooks.space
+            if self.hooks is not None
+            else dsmc.state_space(self.env, self.env_params.collision)
+        )
 
     # --- the plan ------------------------------------------------------------------------
     def plan(self) -> list[Call]:
@@ -156,13 +157,8 @@ class Run:
         at W and at every selection point W + jU. A staged run's other calls are no
         snapshots, so that every method of a grid picks its best policy from as many
         snapshots as the others."""
-        cfg, stage = self.config, self.config.stage
-        ends = set(range(cfg.snapshot_every, cfg.episodes + 1, cfg.snapshot_every)) | {cfg.episodes}
-        if self.staged:
-            ends.add(min(stage.W, cfg.episodes))
-            if stage.restarts:
-                ends |= set(range(stage.W + stage.U, cfg.episodes, stage.U))
-        ends = sorted(e for e in ends if e > 0)
+        cfg = self.config
+        ends = self.schedule.call_ends(cfg.snapshot_every)
         return [
             Call(start, end, end % cfg.snapshot_every == 0 or end == cfg.episodes)
             for start, end in zip([0, *ends[:-1]], ends, strict=True)
@@ -330,10 +326,9 @@ class Run:
             records["psi"] = np.asarray(s.hook_state.psi_log[i, blocks])
         selections, episodes = {}, np.zeros(0, np.int64)
         if self.restarts:
-            js = self.hooks.selection_episodes(call.start, call.end)
+            js = self.schedule.selections_in(call.start, call.end)
             selections = {k: np.asarray(v[i])[js] for k, v in s.hook_state.selections.as_dict().items()}
-            stage = self.config.stage
-            episodes = np.array([stage.W + j * stage.U for j in js], np.int64)
+            episodes = np.array([self.schedule.selections[j] for j in js], np.int64)
         leaves = [np.asarray(p[i]) for p in jax.tree.leaves(params)]
         return SeedCall(records=records, params=leaves, selections=selections, selection_episode=episodes)
 

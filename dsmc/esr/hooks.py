@@ -2,17 +2,13 @@
 the loop's observer (candidate collection), the start table of each method, and the
 L- and U-stages that one seed runs at its boundaries (``agents.loop``'s ``on_boundary``).
 
-Schedule (episodes e, per seed): W pre-training episodes with no stage; at e = W the first
-stage point (evaluate the originals, update psi; with restarts, select and evaluate the
-first pseudo set); after that, every L episodes the L-stage and every U episodes the
-U-stage. Everything here is traced for one seed; the driver (``dsmc.esr.driver``) vmaps
-and schedules it.
+When the stages run is ``dsmc.esr.schedule``'s. Everything here is traced for one seed;
+the driver (``dsmc.esr.driver``) vmaps and schedules it.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import jax
 import jax.numpy as jnp
@@ -97,9 +93,8 @@ class ESRHooks:
         self.budget = stage.pseudo_capacity(len(track.free_cells)) if stage.restarts else 0  # B
         self.n_cells = track.grid.size
         self.goal_distance = track.goal_distance.ravel()
-        self.n_sets = (
-            max(1, math.ceil(max(config.episodes - stage.W, 0) / stage.U) + 1) if stage.restarts else 1
-        )
+        self.schedule = config.schedule
+        self.n_sets = self.schedule.n_sets
         self.space = state_space(env, env_params.collision)
         self.orig_index = self.space.index(
             jnp.asarray(self.original_pos), jnp.zeros_like(jnp.asarray(self.original_pos))
@@ -142,7 +137,7 @@ class ESRHooks:
         return make_starts(pos, np.zeros_like(pos), prob, priority)
 
     def init(self, key: jax.Array) -> ESRState:
-        n_blocks = self.config.episodes // self.block + 1
+        n_blocks = self.schedule.n_blocks
         n_sel, budget = self.n_sets, max(self.budget, 1)
         return ESRState(
             candidates=None if self.pseudo is None else self.pseudo.strategy.init(key),
@@ -178,7 +173,7 @@ class ESRHooks:
         """Evaluate the original regions and update psi (Algorithm 7 lines 20-23)."""
         stage = self.config.stage
         e_orig = self.evaluator(self.learner.policy(learner_state), self.orig_index, key)
-        psi = psi_of(e_orig, stage.psi_floor(self.config.learner), stage.psi_max)
+        psi = psi_of(e_orig, self.config.psi_min, stage.psi_max)
         b = episode // self.block
         esr = esr.replace(
             e_orig=e_orig,
@@ -199,7 +194,7 @@ class ESRHooks:
         p = p.replace(e=jnp.where(p.valid, e_pseudo, 0.0))
         pseudo_cells = jnp.where(p.valid, self.pseudo.ctx.cells[jnp.maximum(p.states, 0)], self.n_cells)
         per_cell = jnp.zeros(self.n_cells, jnp.int32).at[pseudo_cells].add(1, mode="drop")
-        j = (episode - self.config.stage.W) // self.config.stage.U
+        j = self.schedule.selection_index(episode)
         logged = Selections(
             pseudo=p.states,
             pseudo_qual=p.qual,
@@ -216,29 +211,24 @@ class ESRHooks:
         return esr, self._refreshed_starts(esr, starts)
 
     def on_boundary(self, learner_state, esr: ESRState, starts, key, episode):
-        """The stages due for one seed that has finished ``episode`` episodes: the L-stage
-        from W on, the U-stage at W + jU (before the last episode). Real branches: the loop
-        calls this for one seed at a time."""
-        stage = self.config.stage
+        """The stages due for one seed that has finished ``episode`` episodes
+        (``dsmc.esr.schedule``): the L-stage from W on, the U-stage at W + jU (before the
+        last episode). Real branches: the loop calls this for one seed at a time."""
         k_l, k_u, key = jax.random.split(key, 3)
-        after_w = episode >= stage.W
         keep = lambda esr, starts: (esr, starts)
         esr, starts = jax.lax.cond(
-            after_w, lambda e, s: self.l_stage(learner_state, e, s, k_l, episode), keep, esr, starts
+            self.schedule.is_l_stage(episode),
+            lambda e, s: self.l_stage(learner_state, e, s, k_l, episode),
+            keep,
+            esr,
+            starts,
         )
         if self.pseudo is not None:
-            select = after_w & ((episode - stage.W) % stage.U == 0) & (episode < self.config.episodes)
             esr, starts = jax.lax.cond(
-                select, lambda e, s: self.u_stage(learner_state, e, s, k_u, episode), keep, esr, starts
+                self.schedule.is_u_stage(episode),
+                lambda e, s: self.u_stage(learner_state, e, s, k_u, episode),
+                keep,
+                esr,
+                starts,
             )
         return esr, starts, key
-
-    def selection_episodes(self, start: int, end: int) -> list[int]:
-        """The U-stages j whose selection falls in the call of episodes (start, end] (the
-        selection at e = W = 0 belongs to the first call)."""
-        stage, first = self.config.stage, start if start == 0 else start + 1
-        return [
-            j
-            for j in range(self.n_sets)
-            if first <= stage.W + j * stage.U <= end and stage.W + j * stage.U < self.config.episodes
-        ]

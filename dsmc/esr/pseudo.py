@@ -26,6 +26,7 @@ from agents.rnd import RND, RNDState
 from racetrack_jax import CRASHED, is_terminal, transition_reward
 
 NEG = -jnp.inf
+LIMITS = ("single", "regions2", "regions3", "max")  # the distance limits (section 5.4)
 
 
 # --- selection under a distance limit -------------------------------------------------

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from dsmc.bounds import sample_size
+from dsmc.esr.pseudo import LIMITS, STRATEGY_CLASSES
 from dsmc.exact import policy_values
 from dsmc.smc import rollout_sums
 from racetrack_jax.fields import Choice, Number, check_fields
@@ -18,8 +19,7 @@ from racetrack_jax.policy import TablePolicy
 
 METHODS = ("none", "eid", "epr", "eidp", "eprp")
 PROPERTIES = ("grp", "return")
-STRATEGIES = ("random", "crash", "value", "novelty", "frontier")
-LIMITS = ("single", "regions2", "regions3", "max")
+STRATEGIES = tuple(STRATEGY_CLASSES)  # the thesis's four and the project's frontier
 ENGINES = ("smc", "exact")
 MAX_EPISODES = 10**8  # the most episodes a stage schedule may name (the thesis's runs: 4 x 10^5)
 EIDP_SHARES = ("psi", "joint")
@@ -88,7 +88,7 @@ class StageConfig:
                 f"strategy and limit choose pseudo initial states; method {self.method!r} does not restart "
                 "(use eidp or eprp)"
             )
-        psi_min = self.psi_floor("dqn")
+        psi_min = self.psi_floor(0.0)  # a learner's default is RunConfig's to check
         if not (0 <= psi_min <= 1 and 0 <= self.psi_max <= 1 and psi_min <= 1 - self.psi_max):
             raise ValueError(
                 f"psi bounds must lie in [0, 1] with psi_min <= 1 - psi_max, got {psi_min} and {self.psi_max}"
@@ -125,9 +125,10 @@ class StageConfig:
         """eps: DSMC's error bound."""
         return self.eps if self.eps is not None else (0.05 if self.prop == "grp" else 4.0)
 
-    def psi_floor(self, learner: str) -> float:
-        """psi_min: 0.2 for DQN, 0.4 for PPO unless set (Appendix A.1)."""
-        return self.psi_min if self.psi_min is not None else (0.4 if learner == "ppo" else 0.2)
+    def psi_floor(self, default: float) -> float:
+        """psi_min, or the learner's ``default`` where unset (``RunConfig.psi_min``: 0.2 for
+        DQN, 0.4 for PPO, Appendix A.1)."""
+        return self.psi_min if self.psi_min is not None else default
 
     def pseudo_capacity(self, n_free_cells: int) -> int:
         return self.B if self.B is not None else max(1, n_free_cells // 4)

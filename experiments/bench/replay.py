@@ -1,5 +1,7 @@
 """The replay work of one DQNPR gradient step: our sum tree against flashbax's prioritised
-flat buffer (when installed; its correctness is checked in tests/test_flashbax.py)."""
+flat buffer (when installed: ``pip install -e ".[bench]"``), and the design's evidence for
+keeping our own tree: whether flashbax gives a new item the running maximum priority, where
+the thesis stores each transition with a priority the caller computes."""
 
 from __future__ import annotations
 
@@ -8,6 +10,7 @@ import time
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from agents import replay as rb
 from agents.loop import Transition
@@ -77,6 +80,7 @@ def run(args) -> dict:
             sample = buffer.sample(state, k_sample)
             return buffer.set_priorities(state, sample.indices, jax.random.uniform(k_new, (batch,)))
 
+        result["flashbax_new_item_gets_the_max_priority"] = _new_item_priority(flashbax) == 5.0
         init = seeds(lambda: buffer.init(item))
         fns["flashbax"] = timed(lambda st, key: flashbax_cycle(st, key, False), init)
         fns["flashbax_own_priorities"] = timed(lambda st, key: flashbax_cycle(st, key, True), init)
@@ -87,3 +91,20 @@ def run(args) -> dict:
             result[f"ratio_{name}_to_ours"] = median_ratio(times, name, "ours")
     result["times"] = times
     return result
+
+
+def _new_item_priority(flashbax) -> float:
+    """The priority flashbax gives a new item after priorities 5 and 2 were set (a flat
+    buffer's item i pairs adds i and i + 1: the fifth add completes item 3)."""
+    capacity = 64
+    item = {"pos": jnp.zeros(2, jnp.int8), "action": jnp.zeros((), jnp.int8)}
+    buffer = flashbax.make_prioritised_flat_buffer(
+        max_length=capacity, min_length=1, sample_batch_size=4, add_sequences=False,
+        add_batch_size=None, priority_exponent=1.0,
+    )  # fmt: skip
+    state = buffer.init(item)
+    for i in range(4):
+        state = buffer.add(state, jax.tree.map(lambda x, i=i: x + i, item))
+    state = buffer.set_priorities(state, jnp.array([0, 1]), jnp.array([5.0, 2.0]))
+    state = buffer.add(state, item)
+    return float(np.asarray(state.sum_tree_state.nodes)[-capacity:][3])

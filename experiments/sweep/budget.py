@@ -212,7 +212,7 @@ def final_cost(cfg, probe: Probe, engine: str, length: float, tied: int = 1) -> 
 def estimate(jobs: list[Job], folders: list[Path] = (), engine: str = "exact") -> list[Estimate]:
     """Seconds per job on this machine: episodes x (episode length x the probe's seconds per
     step + its seconds per episode), plus each seed's L- and U-stages
-    (``RunConfig.stage_counts``) at the probe's cost of one, plus the final evaluation with
+    (``RunConfig.schedule``) at the probe's cost of one, plus the final evaluation with
     ``engine`` (``final_cost``; with smc one global evaluation is likely, 10 the most).
     The episode length is the mean of finished runs of the same map, noise, learner and
     method in ``folders`` (and in the repository's results/reproduction), with a range of
@@ -225,7 +225,7 @@ def estimate(jobs: list[Job], folders: list[Path] = (), engine: str = "exact") -
         cfg = job.config
         print(f"probing {job.agent} @ {job.map} ({k + 1} of {len(jobs)})", file=sys.stderr, flush=True)
         probe = _probe(probe_config(cfg), engine)
-        n_l, n_u = cfg.stage_counts()
+        n_l, n_u = cfg.schedule.counts()
         cost = lambda length, tied=1, cfg=cfg, probe=probe, n_l=n_l, n_u=n_u: (
             cfg.episodes * (length * probe.step_s + probe.episode_s)
             + cfg.seeds * (n_l * probe.l_stage_s + n_u * probe.u_stage_s)

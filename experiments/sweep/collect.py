@@ -16,7 +16,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from experiments.sweep.errors import SweepError
+from experiments.sweep.errors import SweepError, command
 from experiments.sweep.files import config_changes
 from experiments.sweep.folder import RunFolder, SweepFolder, run_slug
 
@@ -70,17 +70,14 @@ def collect(sources: list[Path], into: Path) -> list[str]:
     return copied
 
 
+@command
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(allow_abbrev=False, prog="python -m experiments.sweep.collect", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     parser.add_argument("sources", nargs="+", type=Path, help="results folders of sweeps")
     parser.add_argument("--into", type=Path, required=True, help="the folder to keep")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
-    try:
-        copied = collect(args.sources, args.into)
-    except SweepError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    copied = collect(args.sources, args.into)
     print(f"{len(copied)} runs in {args.into}: {', '.join(copied)}")
     return 0
 

@@ -20,17 +20,25 @@ import numpy as np
 
 from agents import replay
 from dsmc.esr import RunConfig
+from dsmc.esr.config import LEARNER_KINDS
 from experiments.sweep.errors import SweepError
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """Write ``data`` to ``path`` whole or not at all: into a temporary file of this
+    process, then renamed over it. A write that fails (a full disk, no permission) leaves
+    ``path`` as it was and no temporary file, and is a SweepError naming the file."""
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    tmp.replace(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        tmp.replace(path)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        raise SweepError(f"cannot write {path}: {err.strerror or err}") from None
 
 
 def atomic_write_json(path: Path, obj) -> None:
@@ -133,14 +141,23 @@ DEFAULTS = _flat(
 )  # a key a stored run lacks had its default then
 
 
+# where a run's seeds compute, not what: the same run to float rounding (tests/test_esr.py
+# compares a sharded run with its unsharded twin), so a resumed run may change it
+PLACEMENT = ("shard_seeds",)
+
+
 def _read_by_the_run(flat: dict) -> dict:
     """The settings a run reads: not the other learner's section, and of a plain run's
     [stage] only ``prop`` (the final evaluation's metric)."""
-    ppo = flat.get("learner", DEFAULTS["learner"]) == "ppo"
+    kind = LEARNER_KINDS.get(flat.get("learner", DEFAULTS["learner"]))
+    other = [
+        f"{k.section}." for k in LEARNER_KINDS.values() if kind is not None and k.section != kind.section
+    ]
     plain = flat.get("stage.method", DEFAULTS["stage.method"]) == "none"
     skip = lambda key: (
-        key.startswith("dqn." if ppo else "ppo.")
+        any(key.startswith(section) for section in other)
         or (plain and key.startswith("stage.") and key != "stage.prop")
+        or key in PLACEMENT
     )
     return {k: v for k, v in flat.items() if not skip(k)}
 

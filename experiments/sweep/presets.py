@@ -16,7 +16,8 @@ from agents.ppo import PPOConfig
 from dsmc.esr import RunConfig, StageConfig
 from experiments.sweep.errors import SweepError
 from experiments.sweep.folder import run_slug
-from racetrack_jax import TrackError, load_track
+from racetrack_jax import TrackError, load_track, shipped_maps
+from racetrack_jax.track import resolve_track_path
 
 RUN_KEYS = {
     "episodes",
@@ -220,11 +221,12 @@ def build_jobs(
         map_list = parse_maps(entries, known_noise, f"{source} [[maps]]")
     else:
         map_list = parse_maps(maps, known_noise)
-    for name, _ in map_list:
-        try:
+    try:
+        for name, _ in map_list:
             load_track(name)
-        except TrackError as err:
-            raise SweepError(str(err)) from err
+        map_list = [(_stored_map(name), noise) for name, noise in map_list]
+    except TrackError as err:
+        raise SweepError(str(err)) from err
     base = {k: preset[k] for k in RUN_KEYS if k in preset}
     if seeds is not None:
         base["seeds"] = seeds
@@ -249,6 +251,8 @@ def build_jobs(
                 dqn = DQNConfig(**pick(DQN_KEYS, "dqn"))
                 ppo = PPOConfig(**pick(PPO_KEYS, "ppo"))
                 only = agent.get("maps")
+                if only is not None:  # the maps it names, as the map list holds them
+                    only = [_stored_map(str(m)) for m in only]
                 for map_name, noise in map_list:
                     if only is not None and map_name not in only:
                         continue
@@ -281,6 +285,13 @@ def config_dict(config: RunConfig) -> dict:
 def job_record(job: Job) -> dict:
     """What identifies a run: its agent, configuration and the content of its track."""
     return {"agent": job.agent, **config_dict(job.config), "track_sha1": load_track(job.config.map).digest}
+
+
+def _stored_map(name: str) -> str:
+    """How a job names its map: a shipped map by its name, a track file by its absolute
+    path, so that the run's config.json reads the same from any working directory."""
+    path = resolve_track_path(name)
+    return name if path == shipped_maps().get(name) else str(path.resolve())
 
 
 def _tupled(section: dict) -> dict:
