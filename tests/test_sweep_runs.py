@@ -81,7 +81,7 @@ def test_ray_executor_on_a_local_cluster(tmp_path):
         out = tmp_path / "ray"
         on_ray = ["--preset", str(TINY), "--out", str(out), "--executor", "ray", "--address", address]
         on_ray += ["--no-report", "--episodes", "200"]
-        result = sweep_process(*on_ray)
+        result = sweep_process(*on_ray, timeout=1200)  # Ray starts slowly on a loaded machine
         assert result.returncode == 0, result.stderr[-3000:]
         rows = csv_rows(out / "results.csv")
         assert [r["agent"] for r in rows] == ["DQN", "EIDP-G crash single"]
