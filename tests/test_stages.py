@@ -289,7 +289,7 @@ def test_frontier_scores_the_walks_first_candidates_by_their_evaluation():
     def strategy(budget):
         ctx = SimpleNamespace(
             config=StageConfig(method="eidp", strategy="frontier", limit="single", B=budget),
-            env=SimpleNamespace(track=SimpleNamespace(free_cells=np.zeros((40, 2)))),
+            budget=budget,
             space=SimpleNamespace(size=8),
             evaluator=lambda policy, states, key: e_of[states],
         )

@@ -68,6 +68,7 @@ class StageContext:
     cells: jax.Array  # int32[N]: each state's cell
     features: jax.Array  # float32[N, 4]: (x, y, vx, vy), for the max distance limit
     evaluator: Evaluator  # the stages' E(J), for the frontier strategy
+    budget: int  # B: pseudo initial states per set
 
 
 class CandidateObserver:
@@ -119,6 +120,7 @@ class ESRHooks:
                 cells=jnp.asarray(track.cell_index(self.space.pos), jnp.int32),
                 features=jnp.asarray(np.concatenate([self.space.pos, self.space.vel], -1), jnp.float32),
                 evaluator=self.evaluator,
+                budget=self.budget,
             )
             self.pseudo = PseudoStates(ctx, self.budget, self.n_sets)
         self.observer = None if self.pseudo is None else CandidateObserver(self.pseudo)

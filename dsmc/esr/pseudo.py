@@ -264,8 +264,7 @@ class FrontierStrategy(RandomStrategy):
 
     def __init__(self, ctx):
         super().__init__(ctx)
-        budget = ctx.config.pseudo_capacity(len(ctx.env.track.free_cells))
-        self.pool = min(FRONTIER_POOL * budget, ctx.space.size)
+        self.pool = min(FRONTIER_POOL * ctx.budget, ctx.space.size)
 
     def scores(self, c, key, policy):
         k_walk, k_eval = jax.random.split(key)

@@ -11,7 +11,6 @@ episodes (a selection at the last episode would train no one).
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import jax
 
@@ -43,7 +42,7 @@ class Schedule:
     def n_sets(self) -> int:
         """Rows of the selection log and sets the archive holds: one per U-stage and one
         spare (at least 1, so that the tables keep a shape without restarts)."""
-        return max(1, math.ceil(max(self.episodes - self.W, 0) / self.U) + 1) if self.restarts else 1
+        return len(self.selections) + 1
 
     def counts(self) -> tuple[int, int]:
         """(L-stages, U-stages) one seed runs; (0, 0) without stages."""
