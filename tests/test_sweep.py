@@ -257,16 +257,16 @@ def test_the_estimate_takes_its_episode_length_from_finished_runs(tmp_path):
         "mean_episode_length": 20.0,
     }
     atomic_write_json(tmp_path / "done" / "summary.json", {"row": row})
-    uncalibrated, calibrated = estimate([job])[0], estimate([job], [tmp_path])[0]
-    assert uncalibrated.basis == "uncalibrated" and calibrated.basis == "finished runs"
+    uncalibrated, calibrated = estimate([job])[0], estimate([job], tmp_path)[0]
+    assert uncalibrated.basis == "probe, uncalibrated" and calibrated.basis == "probe, lengths of its kind"
     assert uncalibrated.low <= uncalibrated.likely <= uncalibrated.high
     assert calibrated.low < calibrated.likely < calibrated.high
     twice = {**row, "mean_episode_length": 40.0}
     atomic_write_json(tmp_path / "done" / "summary.json", {"row": twice})
-    longer = estimate([job], [tmp_path])[0]
+    longer = estimate([job], tmp_path)[0]
     assert longer.likely > calibrated.likely  # the steps scale with the measured length
     # a statistical final evaluation: its rollouts measured, up to 10 tied global evaluations
-    smc = estimate([job], [tmp_path], "smc")[0]
+    smc = estimate([job], tmp_path, "smc")[0]
     assert 0 < smc.low < smc.likely < smc.high and smc.likely != longer.likely
 
 
@@ -283,7 +283,7 @@ def test_the_dry_run_prints_the_wall_time_of_runs_at_once(capsys):
     from experiments.sweep import budget
 
     jobs = build_jobs(load_preset(str(TINY)))
-    costs = [budget.Estimate(1800.0, 3600.0, 7200.0, "uncalibrated")] * len(jobs)
+    costs = [budget.Estimate(1800.0, 3600.0, 7200.0, "probe, uncalibrated")] * len(jobs)
     budget.print_estimate(jobs, costs, [0.0] * len(jobs), [0.0] * len(jobs), n_jobs=2, factor=1.5)
     out = capsys.readouterr().out
     assert f"{len(jobs)} runs, estimated {len(jobs):.1f} hours in total" in out  # one after another

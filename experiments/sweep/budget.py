@@ -19,25 +19,17 @@ import dsmc
 from agents.dqn import replay_capacity
 from dsmc.esr import Run, seed_policy
 from dsmc.smc import DEFAULT_CHUNK
+from experiments.sweep.calibration import RESULTS, Calibration, Estimate
 from experiments.sweep.errors import SweepError
 from experiments.sweep.executors import _die_with_parent
-from experiments.sweep.folder import SweepFolder
-from experiments.sweep.presets import Job
+from experiments.sweep.folder import RunFolder, SweepFolder
+from experiments.sweep.presets import Job, job_record
 from racetrack_jax import Racetrack, load_track
 
 
-@dataclasses.dataclass(frozen=True)
-class Estimate:
-    """Seconds one run takes here: ``likely`` (with a range ``low``-``high``) and where its
-    episode length came from (``basis``)."""
-
-    low: float
-    likely: float
-    high: float
-    basis: str
-
-
-CALIBRATION = Path(__file__).resolve().parents[2] / "results" / "reproduction"  # runs kept in the repository
+def committed_folders() -> list[Path]:
+    """The results folders kept in the repository (each holds a ``sweep.json``)."""
+    return [grid.parent for grid in sorted(RESULTS.rglob("sweep.json"))]
 
 
 def finished_lengths(folders: list[Path]) -> dict[tuple, float]:
@@ -209,40 +201,85 @@ def final_cost(cfg, probe: Probe, engine: str, length: float, tied: int = 1) -> 
     return episodes * runs * length * probe.evaluation_s
 
 
-def estimate(jobs: list[Job], folders: list[Path] = (), engine: str = "exact") -> list[Estimate]:
-    """Seconds per job on this machine: episodes x (episode length x the probe's seconds per
-    step + its seconds per episode), plus each seed's L- and U-stages
-    (``RunConfig.schedule``) at the probe's cost of one, plus the final evaluation with
-    ``engine`` (``final_cost``; with smc one global evaluation is likely, 10 the most).
-    The episode length is the mean of finished runs of the same map, noise, learner and
-    method in ``folders`` (and in the repository's results/reproduction), with a range of
-    0.67-1.5 times it; with none of that kind, of any kind on the same map and noise; with
-    none, the likely figure is the geometric mean of the probe's length (low) and max_steps
-    (high)."""
-    lengths = finished_lengths([*folders, CALIBRATION])
-    out = []
+def remaining_share(job: Job, out: Path | None) -> float:
+    """The share of ``job``'s work still to do in the results folder ``out``: 0 for a finished
+    run of the same configuration, the episodes after its last call file for a partial one,
+    1 for none (or one of another configuration, which the sweep refuses)."""
+    if out is None:
+        return 1.0
+    folder = RunFolder(out, job.slug)
+    try:
+        if not folder.started or folder.compatible(job_record(job)):
+            return 1.0
+        if folder.summary() is not None:
+            return 0.0
+    except SweepError:
+        return 1.0  # an unreadable file: the sweep says what to do with it
+    ends = job.config.schedule.call_ends(job.config.snapshot_every)
+    done = min(folder.n_calls, len(ends))
+    return 1.0 - (ends[done - 1] / job.config.episodes if done else 0.0)
+
+
+def _probed(job: Job, probe: Probe, engine: str, lengths: dict, sibling: str) -> Estimate:
+    """``job``'s seconds from a training probe of its kind (``sibling``'s, the first job of
+    that kind): episodes x (episode length x seconds per step + seconds per episode), each
+    seed's L- and U-stages (``RunConfig.schedule``) at the probe's cost of one, and the final
+    evaluation (``final_cost``; with smc one global evaluation is likely, 10 the most). The
+    episode length is the mean of finished runs of the same map, noise, learner and method
+    (``lengths``), with a range of 0.67-1.5 times it; with none of that kind, of any kind on
+    the same map and noise; with none, the geometric mean of the probe's length (low) and
+    max_steps (high)."""
+    cfg = job.config
+    n_l, n_u = cfg.schedule.counts()
+    cost = lambda length, tied=1: (
+        cfg.episodes * (length * probe.step_s + probe.episode_s)
+        + cfg.seeds * (n_l * probe.l_stage_s + n_u * probe.u_stage_s)
+        + final_cost(cfg, probe, engine, length, tied)
+    )
+    of = "" if sibling == job.agent else f" of {sibling}"
+    task = (cfg.map, float(cfg.noise))
+    kind, known = "lengths of its kind", lengths.get((*task, cfg.learner, cfg.stage.method))
+    if known is None:
+        kind, known = "lengths of the map", lengths.get(task)
+    if known is not None:
+        return Estimate(cost(0.67 * known), cost(known), cost(1.5 * known, 10), f"probe{of}, {kind}")
+    likely = (probe.probe_length * cfg.max_steps) ** 0.5
+    return Estimate(
+        cost(probe.probe_length), cost(likely), cost(cfg.max_steps, 10), f"probe{of}, uncalibrated"
+    )
+
+
+def estimate(
+    jobs: list[Job], out: Path | None = None, engine: str = "exact", calibration: Calibration | None = None
+) -> list[Estimate]:
+    """Seconds per job on this machine, for the work not yet done in ``out``: a finished run
+    costs 0; a run that ``calibration`` (the committed runs) covers costs what they took,
+    scaled to this machine; any other is probed, one training probe per kind of run (map,
+    noise, learner, method), its episode length from finished runs (``_probed``)."""
+    lengths = finished_lengths([*([out] if out else []), *committed_folders()])
+    probes: dict[tuple, tuple[str, Probe]] = {}
+    result = []
     for k, job in enumerate(jobs):
-        cfg = job.config
-        print(f"probing {job.agent} @ {job.map} ({k + 1} of {len(jobs)})", file=sys.stderr, flush=True)
-        probe = _probe(probe_config(cfg), engine)
-        n_l, n_u = cfg.schedule.counts()
-        cost = lambda length, tied=1, cfg=cfg, probe=probe, n_l=n_l, n_u=n_u: (
-            cfg.episodes * (length * probe.step_s + probe.episode_s)
-            + cfg.seeds * (n_l * probe.l_stage_s + n_u * probe.u_stage_s)
-            + final_cost(cfg, probe, engine, length, tied)
-        )
-        task = (cfg.map, float(cfg.noise))
-        kind, known = "finished runs", lengths.get((*task, cfg.learner, cfg.stage.method))
-        if known is None:
-            kind, known = "finished runs of the map", lengths.get(task)
-        if known is not None:
-            out.append(Estimate(cost(0.67 * known), cost(known), cost(1.5 * known, 10), kind))
+        cfg, share = job.config, remaining_share(job, out)
+        if share == 0:
+            found = Estimate(0.0, 0.0, 0.0, "finished")
         else:
-            likely = (probe.probe_length * cfg.max_steps) ** 0.5
-            out.append(
-                Estimate(cost(probe.probe_length), cost(likely), cost(cfg.max_steps, 10), "uncalibrated")
-            )
-    return out
+            found = calibration.estimate(job, engine) if calibration else None
+        if found is None:
+            kind = (cfg.map, float(cfg.noise), cfg.learner, cfg.stage.method, cfg.seeds)
+            if kind not in probes:
+                print(
+                    f"probing {job.agent} @ {job.map} ({k + 1} of {len(jobs)})", file=sys.stderr, flush=True
+                )
+                probes[kind] = (job.agent, _probe(probe_config(cfg), engine))
+            sibling, probe = probes[kind]
+            found = _probed(job, probe, engine, lengths, sibling)
+        result.append(
+            Estimate(share * found.low, share * found.likely, share * found.high, found.basis)
+            if share < 1
+            else found
+        )
+    return result
 
 
 def physical_memory() -> int:
@@ -284,8 +321,9 @@ def print_estimate(
     n_jobs: int = 1,
     factor: float = 1.0,
 ) -> None:
-    """The grid's table and totals: each run alone, and with ``n_jobs`` at once the grid's
-    wall time, each run ``factor`` (``sharing_factor``) times as long as alone."""
+    """The grid's table and totals, and with ``n_jobs`` at once the grid's wall time: a
+    probed run ``factor`` (``sharing_factor``) times as long as alone, a calibrated one as
+    long as its committed run took (they ran two at once on 2 cores)."""
     head = f"{'agent':<44} {'map':<16} {'seeds':>5} {'episodes':>9} {'replay GiB':>10} {'states GiB':>10}"
     print(f"{head} {'hours (likely, range)':>24}  basis")
     for job, cost, need, states in zip(jobs, costs, memory, space, strict=True):
@@ -296,23 +334,27 @@ def print_estimate(
         )
     likely, low, high = (sum(getattr(c, f) for c in costs) / 3600 for f in ("likely", "low", "high"))
     print(
-        f"{len(jobs)} runs, estimated {likely:.1f} hours in total on this machine ({low:.1f} to {high:.1f}), "
-        "each run alone"
+        f"{len(jobs)} runs, estimated {likely:.1f} hours in total on this machine ({low:.1f} to {high:.1f})"
     )
     if n_jobs > 1:
-        wall = [
-            wall_seconds([factor * getattr(c, f) for c in costs], n_jobs) / 3600
-            for f in ("likely", "low", "high")
-        ]
+        shared = lambda c, f: getattr(c, f) * (factor if c.basis.startswith("probe") else 1.0)
+        wall = [wall_seconds([shared(c, f) for c in costs], n_jobs) / 3600 for f in ("likely", "low", "high")]
+        shared_note = (
+            f"; a probed run takes {factor:.2f} times as long beside {n_jobs - 1} other{'s' if n_jobs > 2 else ''} "
+            f"(measured: {n_jobs} probes at once)"
+            if any(c.basis.startswith("probe") for c in costs)
+            else ""
+        )
         print(
-            f"with --jobs {n_jobs}: {wall[0]:.1f} hours of wall time ({wall[1]:.1f} to {wall[2]:.1f}); each run "
-            f"takes {factor:.2f} times as long beside {n_jobs - 1} other{'s' if n_jobs > 2 else ''} (measured: "
-            f"{n_jobs} probes at once)"
+            f"with --jobs {n_jobs}: {wall[0]:.1f} hours of wall time ({wall[1]:.1f} to {wall[2]:.1f}){shared_note}"
         )
     print(
-        "(anything else the machine runs meanwhile slows the runs further. Basis: the episode length "
-        "of finished runs of the same kind, of the map, or uncalibrated: between the probe's episode "
-        "length and max_steps)"
+        "(basis: 'committed run' is the time a run of the same configuration kept in results/ took, two "
+        "runs at once on a 2-core machine, scaled by episodes x seeds and by this machine's speed against "
+        "that one's; 'committed runs of kind' the same from runs of the map, noise, learner and method; "
+        "'probe' a short training run here, alone, with the episode length of finished runs of its kind, "
+        "of the map, or uncalibrated: between the probe's and max_steps. Anything else the machine runs "
+        "meanwhile slows the runs further)"
     )
     largest = max(2 * m + x for m, x in zip(memory, space, strict=True))
     print(

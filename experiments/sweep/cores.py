@@ -1,10 +1,12 @@
-"""The CPU cores this process may use: the one count behind the sweep's default ``--jobs``
-and the test suite's workers (``tests/conftest.py``). No JAX here, so that reading it costs
-nothing at start-up."""
+"""The CPU this process runs on: the cores it may use (the one count behind the sweep's
+default ``--jobs`` and the test suite's workers, ``tests/conftest.py``) and its model name
+(recorded with each run). No JAX here, so that reading it costs nothing at start-up."""
 
 from __future__ import annotations
 
 import os
+import platform
+from pathlib import Path
 
 
 def usable_cores() -> int:
@@ -12,3 +14,14 @@ def usable_cores() -> int:
     the machine's."""
     affinity = getattr(os, "sched_getaffinity", None)
     return len(affinity(0)) if affinity is not None else (os.cpu_count() or 1)
+
+
+def cpu_model() -> str:
+    """The CPU's model name (Linux's /proc/cpuinfo), else the machine type."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.machine()

@@ -45,6 +45,7 @@ from experiments.sweep.files import (
     write_records,
     write_table,
 )
+from experiments.sweep.progress import LoggedTime, logged_time
 
 CHECKPOINT_MAGIC = b"dsmc-esr checkpoint\n"
 CHECKPOINT_VERSION = 1
@@ -97,6 +98,10 @@ class RunFolder:
     @property
     def log(self) -> Path:
         return self.file("log.txt")
+
+    def logged_time(self) -> LoggedTime | None:
+        """The seconds its log shows the run took (``progress.logged_time``)."""
+        return logged_time(self.log.read_text(errors="replace")) if self.log.exists() else None
 
     def _call(self, i: int) -> Path:
         return self.file(f"call-{i:04d}.npz")

@@ -11,6 +11,7 @@ terminal without garbling it.
 from __future__ import annotations
 
 import dataclasses
+import re
 import sys
 import threading
 import time
@@ -195,3 +196,42 @@ class Progress:
         eta = (self.total - done) / rate if rate else float("nan")
         self._write(f"{self.label}: {done}/{self.total} episodes {stats.line()} ETA {eta:.0f}s")
         self.display.show(CallEvent(self.label, done, first_done, self.total, eta, stats))
+
+
+@dataclasses.dataclass(frozen=True)
+class LoggedTime:
+    """Seconds a run's log shows it took: ``train_s``, each call from the line before it
+    within one process (the first call of a process from its ``training`` line, so its
+    compilation counts, as it does in any run); ``evaluation_s``, the final evaluation from
+    its first line to ``done``."""
+
+    train_s: float
+    evaluation_s: float
+
+
+_CALL_LINE = re.compile(r"\d+/\d+ episodes ")
+
+
+def logged_time(text: str) -> LoggedTime | None:
+    """``Progress``'s lines read back: the run's measured seconds, or None when the log does
+    not hold a finished run (no call, or no ``done`` after a final evaluation). Only the
+    time of day is written, so a gap is taken modulo a day; the time between processes (a
+    stopped run, resumed later) is not counted."""
+    train = evaluation = 0.0
+    last, phase = None, None
+    for line in text.splitlines():
+        stamp, _, rest = line.partition(" ")
+        try:
+            hours, minutes, seconds = (int(x) for x in stamp.split(":"))
+        except ValueError:
+            continue  # not a progress line
+        now, message = hours * 3600 + minutes * 60 + seconds, rest.partition(": ")[2]
+        if message.startswith("training"):
+            last, phase = now, "train"
+        elif message.startswith("final evaluation ("):
+            last, phase = now, "evaluation"
+        elif phase == "train" and _CALL_LINE.match(message):
+            train, last = train + (now - last) % 86400, now
+        elif phase == "evaluation" and message.startswith("done:"):
+            evaluation, phase = float((now - last) % 86400), None
+    return LoggedTime(train, evaluation) if train > 0 and phase is None and last is not None else None

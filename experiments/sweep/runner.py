@@ -18,6 +18,7 @@ import dsmc
 from dsmc.esr import CallResult, DivergenceError, Run, watch_divergence
 from experiments.evaluate import final_evaluation
 from experiments.sweep.budget import physical_memory
+from experiments.sweep.cores import cpu_model
 from experiments.sweep.errors import SweepError
 from experiments.sweep.folder import RunFolder
 from experiments.sweep.presets import Job, job_record
@@ -139,17 +140,6 @@ def run_job(job: Job, out: Path, final_eval: str = "exact", label: str = "", dis
     return summary
 
 
-def _cpu_model() -> str:
-    """The CPU's model name (Linux's /proc/cpuinfo), else the machine type."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.machine()
-
-
 def process_info() -> dict:
     """Where and with what a run executed: its process, host, CPU, the Python, JAX, jaxlib,
     NumPy, flax and optax versions and the JAX backend, and (in a Ray worker) its Ray node.
@@ -160,7 +150,7 @@ def process_info() -> dict:
     info = {
         "pid": os.getpid(),
         "host": socket.gethostname(),
-        "cpu": _cpu_model(),
+        "cpu": cpu_model(),
         "cpu_count": os.cpu_count(),
         "python": platform.python_version(),
         "backend": jax.default_backend(),
