@@ -167,7 +167,7 @@ def results_row(agent, map_name, cfg, best: Score, g_grp, g_ret, optimal_initial
         "limit": stage.limit or "",
         "seeds": cfg.seeds,
         "episodes": cfg.episodes,
-        "best_seed": best.seed,
+        "best_seed": cfg.first_seed + best.seed,  # seeds by their ids (first_seed ..), as the presets name them
         "best_episode": best.episode,
         "initial_grp": float(best.grp),
         "initial_return": float(best.ret),
@@ -178,7 +178,7 @@ def results_row(agent, map_name, cfg, best: Score, g_grp, g_ret, optimal_initial
         "initial_grp_of_optimal": float(best.grp) / optimal_initial if optimal_initial > 0 else float("nan"),
         "final_eval": engine,
         "tied_snapshots": n_tied,
-        "diverged_seeds": " ".join(str(s) for s in diverged_seeds),
+        "diverged_seeds": " ".join(str(cfg.first_seed + s) for s in diverged_seeds),
         "collision": cfg.collision,
         "per_refresh": bool(cfg.dqn.per_refresh) if cfg.kind.replay == "td" else "",
         "useful_fraction": work[0] / max(work[1], 1),
@@ -217,7 +217,7 @@ def final_evaluation(
         considered=considered.reshape(height, width).astype(float),
         pseudo_count=pseudo_count[best.seed].reshape(height, width),
     )
-    folder.write_policy(best.policy, best.seed, best.episode)
+    folder.write_policy(best.policy, cfg.first_seed + best.seed, best.episode)
     # the initial-GRP learning curve: the exact GRP from the original start states of every
     # snapshot, per seed (NaN for a diverged seed)
     episodes = sorted({r.episode for r in scores})
@@ -235,7 +235,7 @@ def final_evaluation(
         per_seed.setdefault(r.seed, []).append(float(r.grp if cfg.stage.prop == "grp" else r.ret))
     return {
         "row": row,
-        "best_by_seed": {str(s): max(v) for s, v in per_seed.items()},
-        "diverged_seeds": list(diverged_seeds),
+        "best_by_seed": {str(cfg.first_seed + s): max(v) for s, v in per_seed.items()},
+        "diverged_seeds": [cfg.first_seed + s for s in diverged_seeds],
         "useful_fraction": row["useful_fraction"],
     }

@@ -45,18 +45,42 @@ def test_the_live_bar_shows_episodes_eta_e_orig_and_the_last_frontier():
     assert "42000/100000 ETA 0:55:00" in narrow and "15000/100000 ETA -:--:--" in narrow
 
 
-def test_a_phase_prints_above_the_bars_and_becomes_the_runs_state(tmp_path):
+def test_a_phase_becomes_the_runs_state_with_no_line_on_the_terminal(tmp_path):
     out = io.StringIO()
     display = LiveDisplay(Console(file=out, width=140, force_terminal=True))
     progress = Progress(tmp_path / "log", LABEL, 100_000, display)
     with display:
         progress.update(1000, 0, STAGED)
         progress.log_line("final evaluation: snapshot 11 of 100")
-    assert f"{LABEL}: final evaluation: snapshot 11 of 100" in out.getvalue()
+    assert f"{LABEL}: final evaluation" not in out.getvalue()  # the bar says it, no line above it
     assert "final evaluation: snapshot 11 of 100" in _table(display, 140)
     log = (tmp_path / "log").read_text().splitlines()  # the log keeps the plain lines
     assert log[0].endswith(f"{LABEL}: 1000/100000 episodes {STAGED.line()} ETA {log[0].split()[-1]}")
     assert log[1].endswith(f"{LABEL}: final evaluation: snapshot 11 of 100")
+
+
+def test_every_run_has_its_bar_from_the_start_of_its_training(tmp_path):
+    display = LiveDisplay(Console(file=io.StringIO(), width=140, force_terminal=True))
+    first = Progress(tmp_path / "a", LABEL, 100_000, display)
+    second = Progress(tmp_path / "b", "[2/2] DQN @ maze", 100_000, display)
+    first.log_line("training", done=0)
+    second.log_line("training from episode 40000", done=40_000)  # resumed: no call finished yet
+    table = _table(display, 140)
+    assert "0/100000" in table and "40000/100000" in table and "training from episode 40000" in table
+
+
+def test_the_eta_follows_the_recent_calls_not_the_compilation(tmp_path, monkeypatch):
+    from experiments.sweep import progress as module
+
+    clock = iter([0.0, 100.0, 110.0, 120.0])  # the first call compiles (100 s), then 10 s a call
+    monkeypatch.setattr(module.time, "perf_counter", lambda: next(clock))
+    recorder = Recorder()
+    progress = Progress(tmp_path / "log", LABEL, 10_000, recorder)
+    for done in (1000, 2000, 3000):
+        progress.update(done, 0, UNSTAGED)
+    etas = [event.eta_s for event in recorder.events]
+    assert etas[0] == 900.0  # one call known: its rate, compilation included
+    assert etas[1:] == [80.0, 70.0]  # then the calls since: 1,000 episodes in 10 s
 
 
 def test_plain_lines_off_a_terminal(capsys):

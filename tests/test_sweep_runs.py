@@ -22,7 +22,7 @@ from agents.dqn import DQNConfig
 from dsmc.esr import Run, divergence
 from experiments.report import main as report_main
 from experiments.sweep.errors import SweepError
-from experiments.sweep.folder import FolderLock, RunFolder
+from experiments.sweep.folder import FolderLock, RunFolder, SweepFolder
 from experiments.sweep.presets import build_jobs, load_preset
 from experiments.sweep.runner import run_job
 from racetrack_jax import FunctionPolicy, Racetrack, load_track
@@ -131,6 +131,7 @@ def test_mark_masks_diverged_seeds_out_of_the_best_snapshot(tmp_path, monkeypatc
     are never chosen; the results row names it."""
     preset = _divergent_preset(tmp_path, lr="8.0e-4", extra='on_divergence = "mark"')
     job = build_jobs(load_preset(str(preset)), episodes=200)[0]
+    job = dataclasses.replace(job, config=dataclasses.replace(job.config, first_seed=5))  # seeds 5 and 6
     calls = []
 
     def seed0_diverges_from_call_1(records):
@@ -139,10 +140,14 @@ def test_mark_masks_diverged_seeds_out_of_the_best_snapshot(tmp_path, monkeypatc
 
     monkeypatch.setattr(divergence, "diverged", seed0_diverges_from_call_1)
     summary = run_job(job, tmp_path / "out")
-    assert summary["row"]["diverged_seeds"] == "0" and summary["row"]["best_seed"] == 1
-    assert summary["diverged_seeds"] == [0] and list(summary["best_by_seed"]) == ["1"]
+    # every file names the seeds by their ids, as --first-seed gave them
+    assert summary["row"]["diverged_seeds"] == "5" and summary["row"]["best_seed"] == 6
+    assert summary["diverged_seeds"] == [5] and list(summary["best_by_seed"]) == ["6"]
     log = (tmp_path / "out" / job.slug / "log.txt").read_text()
-    assert "marked: seed 0 diverged in call 1" in log
+    assert "marked: seed 5 diverged in call 1" in log
+    SweepFolder(tmp_path / "out").write_seed_table([job.slug])
+    seeds = {r["seed"] for r in csv_rows(tmp_path / "out" / "results_seeds.csv")}
+    assert seeds == {"5", "6"}
 
 
 def test_train_marks_or_stops_on_divergence():

@@ -35,16 +35,20 @@ def diverged(records: dict) -> dict[int, str]:
     return out
 
 
-def watch_divergence(records: dict, index: int, call: Call, action: str, marked: dict[int, int]) -> list[str]:
+def watch_divergence(
+    records: dict, index: int, call: Call, action: str, marked: dict[int, int], first_seed: int = 0
+) -> list[str]:
     """The one divergence policy: a seed whose learner went non-finite in call ``index``
     raises DivergenceError (``action`` "stop") or is marked with its first such call in
-    ``marked`` ("mark"; it trains on and is left out of the best snapshot). Returns the
-    descriptions of the newly marked seeds."""
+    ``marked`` ("mark"; it trains on and is left out of the best snapshot). ``marked`` is
+    keyed by the seed's place in the batch; the errors and descriptions name its id
+    (``first_seed`` + place, as the run's files do). Returns the descriptions of the newly
+    marked seeds."""
     news = []
     for seed, what in diverged(records).items():
         if action == "stop":
-            raise DivergenceError(seed, index, call, what)
+            raise DivergenceError(first_seed + seed, index, call, what)
         if seed not in marked:
             marked[seed] = index
-            news.append(str(DivergenceError(seed, index, call, what)))
+            news.append(str(DivergenceError(first_seed + seed, index, call, what)))
     return news

@@ -358,11 +358,12 @@ class SweepFolder:
         for slug in [s for s in order if s in finished] + sorted(finished - set(order)):
             run = self.run(slug)
             row, curves = run.summary()["row"], run.read_curves() or {}
+            first_seed = (run.stored_config() or {}).get("first_seed", 0)  # columns are seeds 0.. of the run
             for metric, episodes, values in self.SEED_METRICS:
                 if episodes not in curves or values not in curves:
                     continue
                 for i, episode in enumerate(curves[episodes]):
-                    for seed, value in enumerate(curves[values][i]):
+                    for seed, value in enumerate(curves[values][i], start=first_seed):
                         key = [slug, row["agent"], row["map"], row["noise"], seed, int(episode)]
                         records.append([*key, metric, f"{float(value):.7g}"])
         columns = ["run", "agent", "map", "noise", "seed", "episode", "metric", "value"]

@@ -10,6 +10,7 @@ terminal without garbling it.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import re
 import sys
@@ -57,10 +58,13 @@ class CallStats:
 
 @dataclasses.dataclass(frozen=True)
 class PhaseEvent:
-    """A phase of a run began, or something happened to it (one line)."""
+    """A phase of a run began, or something happened to it (one line): of a run of
+    ``total`` episodes, ``done`` of them when the event says (a run starting or resuming)."""
 
     label: str
     text: str
+    total: int | None = None
+    done: int | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,8 +102,9 @@ class PlainDisplay:
 
 
 class LiveDisplay:
-    """A rich bar per run (episodes, ETA, E(J_O), psi, the last pseudo frontier, the phase);
-    phase lines print above the bars. A context manager: the bars live inside it."""
+    """A rich bar per run from its first event (episodes, ETA, E(J_O), psi, the last pseudo
+    frontier, the phase or event, such as a marked seed or the result); no plain lines on
+    the terminal (the log has them). A context manager: the bars live inside it."""
 
     def __init__(self, console: Console | None = None):
         fixed = lambda width: Column(no_wrap=True, min_width=width)  # episodes and the ETA are never cut
@@ -129,9 +134,9 @@ class LiveDisplay:
 
     def show(self, event: PhaseEvent | CallEvent) -> None:
         if isinstance(event, PhaseEvent):
-            self.bars.console.print(f"{event.label}: {event.text}", highlight=False)
-            if event.label in self.tasks:  # a phase after training (the final evaluation)
-                self.bars.update(self.tasks[event.label], stats=event.text)
+            task = self._task(event.label, event.total)
+            fields = {"stats": event.text} | ({} if event.done is None else {"completed": event.done})
+            self.bars.update(task, **fields)
             return
         stats = event.stats
         if stats.frontier is not None:
@@ -174,25 +179,32 @@ class Progress:
     """A run's progress: every event into its log, and onto ``display`` (plain lines when
     none is given)."""
 
+    RATE_CALLS = 5  # the ETA's rate is the last calls': later episodes are longer, a process's first call compiles
+
     def __init__(self, log: Path, label: str, total: int, display=None):
         self.log, self.label, self.total = log, label, total
         self.display = display or PlainDisplay()
         self.start = time.perf_counter()
+        self.marks: collections.deque = collections.deque(maxlen=self.RATE_CALLS + 1)  # (time, episodes done)
 
     def _write(self, line: str) -> None:
         with open(self.log, "a") as f:
             f.write(f"{time.strftime('%H:%M:%S')} {line}\n")
 
-    def log_line(self, line: str) -> None:
-        """A phase or event: into the log, and onto the display."""
+    def log_line(self, line: str, done: int | None = None) -> None:
+        """A phase or event (``done``: the episodes done, where the phase says, as training
+        begins): into the log, and onto the display."""
         self._write(f"{self.label}: {line}")
-        self.display.show(PhaseEvent(self.label, line))
+        self.display.show(PhaseEvent(self.label, line, self.total, done))
 
     def update(self, done: int, first_done: int, stats: CallStats) -> None:
         """A call finished: ``done`` episodes of the run (``first_done`` when this process
-        began, so that the ETA is this process's rate)."""
-        elapsed = time.perf_counter() - self.start
-        rate = (done - first_done) / elapsed if elapsed > 0 and done > first_done else 0.0
+        began). The ETA is the rate of the last ``RATE_CALLS`` calls of this process (of its
+        first call alone, compilation included, until there is a second)."""
+        now = time.perf_counter()
+        self.marks.append((now, done))
+        since, from_done = self.marks[0] if len(self.marks) > 1 else (self.start, first_done)
+        rate = (done - from_done) / (now - since) if now > since and done > from_done else 0.0
         eta = (self.total - done) / rate if rate else float("nan")
         self._write(f"{self.label}: {done}/{self.total} episodes {stats.line()} ETA {eta:.0f}s")
         self.display.show(CallEvent(self.label, done, first_done, self.total, eta, stats))

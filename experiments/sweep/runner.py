@@ -104,10 +104,12 @@ def run_job(job: Job, out: Path, final_eval: str = "exact", label: str = "", dis
     progress = Progress(folder.log, label or job.slug, job.config.episodes, display)
     first = plan[done - 1].end if done else 0
     started = time.perf_counter()
-    progress.log_line(f"training from episode {first}" if done else "training")
+    progress.log_line(f"training from episode {first}" if done else "training", done=first)
     for i, result in run.calls(state):
         try:
-            for news in watch_divergence(result.records, i, plan[i], job.config.on_divergence, marked):
+            for news in watch_divergence(
+                result.records, i, plan[i], job.config.on_divergence, marked, job.config.first_seed
+            ):
                 progress.log_line(f"marked: {news}")
         except DivergenceError as err:
             call = plan[i]
