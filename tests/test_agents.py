@@ -40,6 +40,7 @@ def _best_start_grp(config, key=0):
     return curves.max(1), carry, records
 
 
+@pytest.mark.slow
 def test_dqn_learns_after_a_small_buffer_wraps_and_seeds_differ(env):
     """DQN learns to reach the goal, also from a buffer far smaller than the run (the
     defect of a full buffer that dropped every new transition): every transition is
@@ -68,6 +69,7 @@ def test_dqn_learns_after_a_small_buffer_wraps_and_seeds_differ(env):
     assert (considered[:, env.track.grid == 3] == 0).all()  # no stored state stands on a wall
 
 
+@pytest.mark.slow
 def test_dqnpr_learns(env):
     config = _config(3000, seeds=2, learner="dqnpr", dqn=DQNConfig(eps_decay=0.995, capacity=1 << 18))
     best, carry, _ = _best_start_grp(config)  # DQNPR varies more by seed: 0.89-0.97 (8 seeds, keys 0, 1)
@@ -77,6 +79,7 @@ def test_dqnpr_learns(env):
     assert (leaves[:size] > 0).all() and (leaves[size:] == 0).all() and leaves[:size].std() > 0
 
 
+@pytest.mark.slow
 def test_ppo_beats_the_random_policy(env):
     learner = PPO(env, EnvParams(noise_prob=NOISE, random_start=True), PPOConfig(), total_episodes=3000)
     _, carry, records = _best_start_grp(_config(3000, seeds=4, learner="ppo"))
@@ -108,6 +111,7 @@ def test_same_seed_gives_identical_records(env):
     assert not np.array_equal(r1["length"][0], r1["length"][1])
 
 
+@pytest.mark.slow
 def test_episodes_start_where_the_caller_says_and_priorities_steer_sampling(env):
     params = EnvParams(noise_prob=0.0)
     learner = DQN(env, params, DQNConfig(batch_size=64, capacity=8192, replay="region"), total_episodes=60)

@@ -35,6 +35,7 @@ def _execute(run, key=0, seeds=None):
     return run.all_seeds(state), [result for _, result in out]
 
 
+@pytest.mark.slow
 def test_schedule_first_evaluation_after_w_then_every_l_and_selection_every_u():
     run = _run(episodes=1400, W=200, U=400, method="eidp", strategy="crash", limit="regions2")
     plan = run.plan()
@@ -54,6 +55,7 @@ def test_schedule_first_evaluation_after_w_then_every_l_and_selection_every_u():
     assert run.config.schedule.counts() == (np.isfinite(psi[:, 0]).sum(), len(selected))
 
 
+@pytest.mark.slow
 def test_eidp_pseudo_start_share_follows_psi():
     run = _run(
         episodes=1000,
@@ -82,6 +84,7 @@ def test_eidp_pseudo_start_share_follows_psi():
     assert (region[1:] >= joint.n_orig).mean() > 0.6
 
 
+@pytest.mark.slow
 def test_pseudo_states_spread_from_a_far_start():
     # river-deadend: the start line at the bottom, the goals at the top, 28 rows apart
     run = _run("river-deadend", episodes=600, seeds=1, method="eidp", strategy="random", limit="single", B=40)
@@ -106,6 +109,7 @@ def test_reproducible_and_seeds_differ():
     assert not np.array_equal(returns[:, 0], returns[:, 1])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["none", "eidp"])
 def test_a_seed_does_not_depend_on_the_seeds_beside_it(method):
     """Seed i of a 3-seed run is the 1-seed run of seed i: its first block is identical
@@ -173,6 +177,7 @@ def test_statistical_engine_runs_the_network_policy_from_its_table():
     np.testing.assert_allclose(from_table, from_network, rtol=1e-4, atol=1e-7)
 
 
+@pytest.mark.slow
 def test_seed_axis_sharded_over_two_host_devices_gives_the_same_run(tmp_path):
     import os
     import subprocess
@@ -215,6 +220,7 @@ def test_train_runs_a_whole_config_as_a_pure_function_of_its_key():
     assert records["blocks"]["psi"].shape == (2, 2) and len(records["useful_fraction"]) == 2
 
 
+@pytest.mark.slow
 def test_a_seed_done_with_the_run_leaves_the_batch_and_the_others_go_on_alike(monkeypatch):
     """With LEAVE_AFTER 0 a done seed leaves at once: the batch shrinks, the work counted
     is then every step taken, and each seed's run is the one it has in the full batch."""

@@ -123,6 +123,7 @@ def test_out_holding_a_different_config_is_refused(tmp_path):
     assert result.returncode == 2 and "holds results of a different config" in result.stderr
 
 
+@pytest.mark.slow
 def test_dry_run_prints_the_grid_and_a_measured_estimate(tmp_path):
     result = sweep_main("--preset", str(TINY), "--out", str(tmp_path / "o"), "--dry-run")
     assert result.returncode == 0, result.stderr
@@ -245,6 +246,7 @@ def test_config_changes_name_each_setting_and_ignore_what_a_run_does_not_read():
     assert config_changes(record, placed) == []
 
 
+@pytest.mark.slow
 def test_the_estimate_takes_its_episode_length_from_finished_runs(tmp_path):
     from experiments.sweep.budget import estimate
 

@@ -36,6 +36,7 @@ def _alive(pid: int) -> bool:
     return state != "Z"  # a zombie has died
 
 
+@pytest.mark.slow
 def test_sweep_resumes_after_sigkill_with_the_same_table(tmp_path):
     whole = tmp_path / "whole"
     done = sweep_main("--preset", str(TINY), "--out", str(whole), "--no-report")  # --jobs 1
@@ -73,6 +74,7 @@ def test_sweep_resumes_after_sigkill_with_the_same_table(tmp_path):
     assert "figures/initial_grp_best_limit.png" not in text  # one limit ran: that figure would repeat
 
 
+@pytest.mark.slow
 def test_ray_executor_on_a_local_cluster(tmp_path):
     ray = pytest.importorskip("ray")
     context = ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
@@ -126,6 +128,7 @@ def test_a_diverged_run_stops_with_a_clear_error_and_keeps_its_calls(tmp_path):
     assert not list(out.glob("*/checkpoint.pkl"))  # a finished run leaves no checkpoint behind
 
 
+@pytest.mark.slow
 def test_mark_masks_diverged_seeds_out_of_the_best_snapshot(tmp_path, monkeypatch):
     """With on_divergence = "mark" a diverged seed trains on, is logged, and its snapshots
     are never chosen; the results row names it."""
@@ -171,6 +174,7 @@ def test_train_marks_or_stops_on_divergence():
     assert all(np.isfinite(c["loss"]).all() and (c["q_abs_max"] > 0).all() for c in records["calls"])
 
 
+@pytest.mark.slow
 def test_a_changed_track_is_not_resumed_and_progress_shows_off_a_terminal(tmp_path):
     track = tmp_path / "strip.track"
     track.write_text("dim: 3 12\nxxxxxxxxxxxx\ns..........g\nxxxxxxxxxxxx\n")
@@ -289,6 +293,7 @@ def test_missing_call_files_are_found_at_resume(tmp_path, finished_tiny_run):
         run_job(job, out)
 
 
+@pytest.mark.slow
 def test_ctrl_c_stops_with_one_line(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     out = tmp_path / "interrupted"
