@@ -167,7 +167,8 @@ def results_row(agent, map_name, cfg, best: Score, g_grp, g_ret, optimal_initial
         "limit": stage.limit or "",
         "seeds": cfg.seeds,
         "episodes": cfg.episodes,
-        "best_seed": cfg.first_seed + best.seed,  # seeds by their ids (first_seed ..), as the presets name them
+        "best_seed": cfg.first_seed
+        + best.seed,  # seeds by their ids (first_seed ..), as the presets name them
         "best_episode": best.episode,
         "initial_grp": float(best.grp),
         "initial_return": float(best.ret),

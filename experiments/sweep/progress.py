@@ -179,7 +179,9 @@ class Progress:
     """A run's progress: every event into its log, and onto ``display`` (plain lines when
     none is given)."""
 
-    RATE_CALLS = 5  # the ETA's rate is the last calls': later episodes are longer, a process's first call compiles
+    RATE_CALLS = (
+        5  # the ETA's rate is the last calls': later episodes are longer, a process's first call compiles
+    )
 
     def __init__(self, log: Path, label: str, total: int, display=None):
         self.log, self.label, self.total = log, label, total
