@@ -125,7 +125,7 @@ def test_a_diverged_run_stops_with_a_clear_error_and_keeps_its_calls(tmp_path):
     again = sweep_main("--preset", str(fixed), "--out", str(out), "--no-report")
     assert again.returncode == 0, again.stderr[-2000:]
     assert {r["agent"] for r in csv_rows(out / "results.csv")} == {"DQN", "EIDP-G crash single"}
-    assert not list(out.glob("*/checkpoint.pkl"))  # a finished run leaves no checkpoint behind
+    assert not list(out.glob("*/checkpoint.bin"))  # a finished run leaves no checkpoint behind
 
 
 @pytest.mark.slow
@@ -252,16 +252,16 @@ def test_one_table_per_folder_a_lock_and_corrupt_files(tmp_path):
     mismatch = sweep_main("--preset", str(dqn_only), "--out", str(out), *short)
     assert mismatch.returncode == 2 and "does not match this run's state" in mismatch.stderr
     assert "--restart-run DQN__barto-small__0.1" in mismatch.stderr and "Traceback" not in mismatch.stderr
-    data = bytearray((run / "checkpoint.pkl").read_bytes())
+    data = bytearray((run / "checkpoint.bin").read_bytes())
     middle = slice(len(data) // 2, len(data) // 2 + 64)
     data[middle] = bytes(b ^ 0xFF for b in data[middle])  # 64 bytes changed inside the state
-    (run / "checkpoint.pkl").write_bytes(bytes(data))
+    (run / "checkpoint.bin").write_bytes(bytes(data))
     corrupt = sweep_main("--preset", str(dqn_only), "--out", str(out), *short)
     assert (
         corrupt.returncode == 2
-        and "checkpoint.pkl is corrupt (its checksum does not match)" in corrupt.stderr
+        and "checkpoint.bin is corrupt (its checksum does not match)" in corrupt.stderr
     )
-    (run / "checkpoint.pkl").write_bytes(b"garbage")
+    (run / "checkpoint.bin").write_bytes(b"garbage")
     foreign = sweep_main("--preset", str(dqn_only), "--out", str(out), *short)
     assert foreign.returncode == 2 and "is no checkpoint of this version's format" in foreign.stderr
     restarted = sweep_main(
@@ -282,7 +282,7 @@ def test_missing_call_files_are_found_at_resume(tmp_path, finished_tiny_run):
     run = out / job.slug
     shutil.copytree(finished_tiny_run.folder, run)
     (run / "summary.json").unlink()
-    assert not (run / "checkpoint.pkl").exists()  # a finished run left none; make an unfinished one
+    assert not (run / "checkpoint.bin").exists()  # a finished run left none; make an unfinished one
     plan_run = Run(job.config)
     state = plan_run.init(jax.random.key(0))
     state.emitted = 2

@@ -19,8 +19,9 @@ import jax
 import numpy as np
 
 from agents import replay
-from dsmc.esr import RunConfig
+from dsmc.esr import Checkpoint, RunConfig
 from dsmc.esr.config import LEARNER_KINDS
+from dsmc.esr.driver import SeedCall
 from experiments.sweep.errors import SweepError
 
 
@@ -90,40 +91,81 @@ def read_table(path: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
-# --- checkpoints: any pytree, PRNG keys as their data, replay buffers cut ---------------------
-@dataclasses.dataclass(frozen=True)
-class _Key:
-    """A typed PRNG key array on the host: its implementation's name and raw data."""
-
-    impl: str
-    data: np.ndarray
-
-
+# --- checkpoints: arrays only, in the structure of the run that reads them ------------------
+# A checkpoint holds no pickled objects: its pytrees are stored as their leaves in order and
+# read back into the structure of the run that resumes (``like``), so a renamed class or
+# module leaves a saved run readable, and loading one runs no code.
 def _is_key(x) -> bool:
     return isinstance(x, jax.Array) and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
 
 
-def to_host(tree):
-    """Any pytree as picklable numpy: keys as ``_Key``, replay buffers cut to their filled
-    part (``agents.replay.pack``): a checkpoint grows with the transitions stored."""
-    to_np = lambda x: (
-        _Key(str(jax.random.key_impl(x)), np.asarray(jax.random.key_data(x))) if _is_key(x) else np.asarray(x)
-    )
-    return jax.tree.map(to_np, replay.pack(tree))
+def _leaves_to_host(tree, prefix: str) -> dict[str, np.ndarray]:
+    """``tree``'s leaves as numpy arrays named ``prefix/NNNNN`` (PRNG keys as their data),
+    replay buffers cut to their filled part (``agents.replay.pack``): a checkpoint grows
+    with the transitions stored."""
+    leaves = jax.tree.leaves(replay.pack(tree))
+    as_np = lambda x: np.asarray(jax.random.key_data(x)) if _is_key(x) else np.asarray(x)
+    return {f"{prefix}/{i:05d}": as_np(x) for i, x in enumerate(leaves)}
 
 
-def from_host(tree, like):
-    """``to_host``'s inverse: keys rewrapped, buffers padded back to the shapes of ``like``
-    (any pytree of the same structure). Raises ValueError when ``tree`` does not fit it."""
-    is_key = lambda x: isinstance(x, _Key)
-    if jax.tree.structure(tree, is_leaf=is_key) != jax.tree.structure(replay.pack(like)):
+def _leaves_from_host(arrays: dict, prefix: str, like):
+    """``_leaves_to_host``'s inverse in the structure, dtypes and key types of ``like``,
+    buffers padded back to its shapes. Raises ValueError when the arrays do not fit it."""
+    ref_leaves, structure = jax.tree.flatten(replay.pack(like))
+    names = sorted(k for k in arrays if k.startswith(prefix + "/"))
+    if len(names) != len(ref_leaves):
         raise ValueError("the checkpoint does not match this run's state")
-    back = lambda x: jax.random.wrap_key_data(x.data, impl=x.impl) if is_key(x) else x
-    restored = replay.unpack(jax.tree.map(back, tree, is_leaf=is_key), like)
+    back = [
+        jax.random.wrap_key_data(arrays[n], impl=jax.random.key_impl(ref)) if _is_key(ref) else arrays[n]
+        for n, ref in zip(names, ref_leaves, strict=True)
+    ]
+    restored = replay.unpack(jax.tree.unflatten(structure, back), like)
     for got, ref in zip(jax.tree.leaves(restored), jax.tree.leaves(like), strict=True):
         if np.shape(got) != np.shape(ref):
             raise ValueError("the checkpoint does not match this run's state")
     return jax.tree.map(lambda x, ref: x if _is_key(ref) else jax.numpy.asarray(x, ref.dtype), restored, like)
+
+
+def encode_checkpoint(ckpt: Checkpoint, marked: dict[int, int]) -> bytes:
+    """A run's checkpoint and marked seeds as the bytes of one ``.npz`` of plain arrays."""
+    arrays = _leaves_to_host(ckpt.seeds, "seeds")
+    arrays |= {"seed_ids": ckpt.seed_ids, "position": ckpt.position, "work": ckpt.work}
+    arrays |= {"marked": np.array(sorted(marked.items()), np.int64).reshape(-1, 2)}
+    for j, (call, seed, result) in enumerate(ckpt.pending):
+        head = f"pending/{j:05d}"
+        arrays[f"{head}/call_seed"] = np.array([call, seed], np.int64)
+        arrays[f"{head}/selection_episode"] = np.asarray(result.selection_episode)
+        arrays |= {f"{head}/records/{k}": np.asarray(v) for k, v in result.records.items()}
+        arrays |= {f"{head}/selections/{k}": np.asarray(v) for k, v in result.selections.items()}
+        arrays |= {f"{head}/params/{i:05d}": np.asarray(v) for i, v in enumerate(result.params)}
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    return buffer.getvalue()
+
+
+def decode_checkpoint(payload: bytes, like_seeds) -> tuple[Checkpoint, dict[int, int]]:
+    """``encode_checkpoint``'s inverse, the seeds' loop state in the structure and shapes of
+    ``like_seeds`` (a fresh run's, every seed). Raises ValueError (and zipfile's, numpy's
+    errors for bytes that are no archive) when it does not fit."""
+    with np.load(io.BytesIO(payload), allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files}
+    pending = []
+    for head in sorted({"/".join(k.split("/")[:2]) for k in arrays if k.startswith("pending/")}):
+        part = lambda kind, head=head: {
+            k[len(f"{head}/{kind}/") :]: v for k, v in arrays.items() if k.startswith(f"{head}/{kind}/")
+        }
+        call, seed = (int(x) for x in arrays[f"{head}/call_seed"])
+        params = [v for _, v in sorted(part("params").items())]
+        result = SeedCall(part("records"), params, part("selections"), arrays[f"{head}/selection_episode"])
+        pending.append((call, seed, result))
+    ckpt = Checkpoint(
+        seeds=_leaves_from_host(arrays, "seeds", like_seeds),
+        seed_ids=arrays["seed_ids"],
+        position=arrays["position"],
+        pending=tuple(pending),
+        work=arrays["work"],
+    )
+    return ckpt, {int(seed): int(call) for seed, call in arrays["marked"]}
 
 
 def _flat(record: dict, prefix: str = "") -> dict:

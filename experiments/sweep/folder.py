@@ -9,8 +9,8 @@
     OUT/RUN/config.json              the run's full configuration (``RunFolder``)
     OUT/RUN/log.txt                  progress lines
     OUT/RUN/call-0007.npz            records of planned call 7 and the policy snapshot after it
-    OUT/RUN/checkpoint.pkl           the run's state after the last finished call (replay: filled
-                                     part only); removed once the run is finished
+    OUT/RUN/checkpoint.bin           the run's state after the last finished call: a checksum, an .npz
+                                     of plain arrays (replay: filled part only); removed when finished
     OUT/RUN/diverged.json            which seed went non-finite in which call (a stopped run)
     OUT/RUN/curves.npz, best.npz     the final evaluation's learning curves and heatmaps
     OUT/RUN/policy.npz               the best snapshot's greedy policy (``experiments.watch``)
@@ -22,7 +22,6 @@ from __future__ import annotations
 import fcntl
 import hashlib
 import os
-import pickle
 import re
 import shutil
 import zipfile
@@ -38,17 +37,18 @@ from experiments.sweep.files import (
     atomic_write_bytes,
     atomic_write_json,
     config_changes,
-    from_host,
+    decode_checkpoint,
+    encode_checkpoint,
     read_json,
     read_npz,
-    to_host,
     write_records,
     write_table,
 )
 from experiments.sweep.progress import LoggedTime, logged_time
 
 CHECKPOINT_MAGIC = b"dsmc-esr checkpoint\n"
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2  # 1: a pickle (checkpoint.pkl)
+CHECKPOINT, OLD_CHECKPOINT = "checkpoint.bin", "checkpoint.pkl"  # .bin: a header, then an .npz
 MAX_PART = 96  # characters of a folder name's agent or map part (file names stop at 255 bytes)
 
 
@@ -126,7 +126,7 @@ class RunFolder:
 
     def _partial_files(self) -> list[Path]:
         """The files of a run in progress: its calls, checkpoint and divergence mark."""
-        return [*self.path.glob("call-*.npz"), self.file("checkpoint.pkl"), self.file("diverged.json")]
+        return [*self.path.glob("call-*.npz"), *map(self.file, (CHECKPOINT, OLD_CHECKPOINT, "diverged.json"))]
 
     def holds_state(self) -> bool:
         """Whether the folder holds any of a run's files beyond its configuration and log."""
@@ -176,25 +176,29 @@ class RunFolder:
 
     # --- checkpoints ---------------------------------------------------------------------
     def save_checkpoint(self, ckpt: Checkpoint, marked: dict[int, int]) -> None:
-        """The checkpoint behind a header: the format's name and version, and the SHA-256
-        of the payload, so that a file changed on disk is refused, not resumed."""
-        payload = pickle.dumps((to_host(ckpt), dict(marked)), protocol=5)
+        """The checkpoint (plain arrays: ``files.encode_checkpoint``) behind a header: the
+        format's name and version, and the SHA-256 of the payload, so that a file changed on
+        disk is refused, not resumed."""
+        payload = encode_checkpoint(ckpt, marked)
         header = CHECKPOINT_MAGIC + f"{CHECKPOINT_VERSION} {hashlib.sha256(payload).hexdigest()}\n".encode()
-        atomic_write_bytes(self.file("checkpoint.pkl"), header + payload)
+        atomic_write_bytes(self.file(CHECKPOINT), header + payload)
 
     def load_checkpoint(self, like_seeds) -> tuple[Checkpoint, dict[int, int]] | None:
         """The saved checkpoint, its seeds' loop state in the structure and shapes of
         ``like_seeds`` (a fresh run's, every seed), and the marked seeds; None when there is
-        none. A corrupt or foreign file is a SweepError."""
-        path = self.file("checkpoint.pkl")
+        none. A corrupt or foreign file is a SweepError, and so is an older version's
+        (``checkpoint.pkl``: pickles, before version 2)."""
+        if self.file(OLD_CHECKPOINT).exists():
+            raise SweepError(
+                f"{self.file(OLD_CHECKPOINT)} is an older version's checkpoint (pickled), which this code "
+                f"does not read; {self.restart_hint}"
+            )
+        path = self.file(CHECKPOINT)
         if not path.exists():
             return None
         data = path.read_bytes()
         if not data.startswith(CHECKPOINT_MAGIC):
-            raise SweepError(
-                f"{path} is no checkpoint of this version's format (an older version's, or not one); "
-                f"{self.restart_hint}"
-            )
+            raise SweepError(f"{path} is no checkpoint of this version's format; {self.restart_hint}")
         head, _, payload = data[len(CHECKPOINT_MAGIC) :].partition(b"\n")
         version, _, digest = head.decode(errors="replace").partition(" ")
         if version != str(CHECKPOINT_VERSION):
@@ -204,16 +208,11 @@ class RunFolder:
         if hashlib.sha256(payload).hexdigest() != digest:
             raise SweepError(f"{path} is corrupt (its checksum does not match); {self.restart_hint}")
         try:
-            ckpt, marked = pickle.loads(payload)
-            if not isinstance(ckpt, Checkpoint):
-                raise ValueError("not a run checkpoint")
-        except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, ImportError) as err:
-            raise SweepError(f"{path} is corrupt ({err}); {self.restart_hint}") from None
-        try:
-            seeds = from_host(ckpt.seeds, like_seeds)
+            return decode_checkpoint(payload, like_seeds)
         except ValueError as err:
             raise SweepError(f"{path}: {err}; {self.restart_hint}") from None
-        return ckpt.replace(seeds=seeds), marked
+        except (OSError, KeyError, EOFError, zipfile.BadZipFile) as err:
+            raise SweepError(f"{path} is corrupt ({err}); {self.restart_hint}") from None
 
     # --- the run's end -------------------------------------------------------------------
     def mark_diverged(self, info: dict) -> None:
@@ -244,7 +243,7 @@ class RunFolder:
 
     def finish(self, summary: dict) -> None:
         atomic_write_json(self.file("summary.json"), summary)
-        self.file("checkpoint.pkl").unlink(missing_ok=True)  # the summary and the calls hold everything kept
+        self.file(CHECKPOINT).unlink(missing_ok=True)  # the summary and the calls hold everything kept
 
     def summary(self) -> dict | None:
         """The finished run's summary, checked: a ``row`` and ``best_by_seed`` mapping; None
