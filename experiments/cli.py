@@ -11,7 +11,7 @@ import importlib
 import sys
 
 COMMANDS = {
-    "sweep": ("experiments.sweep.cli", "run a preset's grid of training runs, resumable"),
+    "sweep": ("experiments.sweep.__main__", "run a preset's grid of training runs, resumable"),
     "report": ("experiments.report", "figures and report.md of a results folder"),
     "bench": ("experiments.bench.__main__", "speed measurements against the reference"),
     "collect": ("experiments.sweep.collect", "gather finished runs into one results folder"),

@@ -10,7 +10,7 @@ import sys
 import types
 from pathlib import Path
 
-from experiments.sweep import cli
+from experiments.sweep.__main__ import main as sweep_command
 
 TINY = Path(__file__).parent / "data" / "tiny.toml"
 ROOT = Path(__file__).resolve().parents[1]
@@ -29,12 +29,12 @@ def sweep_process(*args, timeout=600):
     )
 
 
-def sweep_main(*args, command=cli.main):
+def sweep_main(*args, command=sweep_command):
     """The command in this process: returncode, stdout, stderr. Only what needs a process
     of its own (a kill, Ctrl-C, Ray, another device count) runs ``sweep_process``; the rest shares
     this worker's compiled programs (a subprocess pays 5-20 s to import and load them)."""
     err, out = io.StringIO(), io.StringIO()
-    if command is cli.main and "--jobs" not in args:
+    if command is sweep_command and "--jobs" not in args:
         args = (*args, "--jobs", "1")
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
         try:

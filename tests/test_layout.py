@@ -28,6 +28,37 @@ def test_every_import_arrow_between_folders_points_down():
     assert not wrong, wrong
 
 
+def test_the_sweep_imports_nothing_of_experiments_above_it():
+    """Inside ``experiments`` the sweep package sits below the tools that read its folders
+    (report, figures, verdicts, watch, ...): it imports only itself and ``evaluate`` (its
+    final evaluation); its entry point ``__main__`` joins it with the report."""
+    wrong = []
+    for path in sorted((ROOT / "experiments" / "sweep").rglob("*.py")):
+        if path.name == "__main__.py":
+            continue
+        for name in sorted(_dotted_imports(path)):
+            inside = name.startswith("experiments.sweep") or name == "experiments.evaluate"
+            if name.startswith("experiments") and not inside:
+                wrong.append(f"{path.relative_to(ROOT)} imports {name}")
+    assert not wrong, wrong
+
+
+def _dotted_imports(path: Path) -> set[str]:
+    """Every module ``path`` imports, by its full name (``from experiments import sweep`` is
+    ``experiments.sweep``), in function bodies too."""
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names |= {alias.name for alias in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names |= (
+                {node.module}
+                if node.module != "experiments"
+                else {f"experiments.{a.name}" for a in node.names}
+            )
+    return names
+
+
 def test_no_module_is_much_over_400_lines():
     long = []
     for folder in FOLDERS:

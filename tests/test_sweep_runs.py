@@ -411,3 +411,21 @@ def test_the_long_table_holds_each_seeds_curves(finished_tiny_run):
     best = {s: max(float(r["value"]) for r in grp if r["seed"] == s) for s in ("0", "1")}
     assert best == pytest.approx({str(k): v for k, v in finished_tiny_run.summary["best_by_seed"].items()})
     assert {r["metric"] for r in rows} == {"initial_grp", "loss", "q_abs_max"}
+
+
+def test_the_sweep_ends_with_its_report_unless_told_not_to(tmp_path, finished_tiny_run):
+    out, job = tmp_path / "out", finished_tiny_run.job
+    shutil.copytree(finished_tiny_run.folder, out / job.slug)  # finished: the sweep only reports
+    dqn_only = tmp_path / "dqn.toml"
+    dqn_only.write_text(
+        TINY.read_text().split("[[agents]]")[0]
+        + '[[agents]]\nname = "DQN"\nlearner = "dqn"\nmethod = "none"\n'
+    )
+    skipped = sweep_main("--preset", str(dqn_only), "--out", str(out), "--episodes", "200", "--no-report")
+    assert skipped.returncode == 0 and not (out / "report.md").exists()
+    done = sweep_main("--preset", str(dqn_only), "--out", str(out), "--episodes", "200")
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert (
+        f"report: {out / 'report.md'}" in done.stdout
+        and "figures/initial_grp.png" in (out / "report.md").read_text()
+    )

@@ -1,4 +1,5 @@
-"""The command line: ``python -m experiments.sweep`` (``--help`` lists the options)."""
+"""The sweep's command line (``--help`` lists the options); ``python -m experiments.sweep``
+(``experiments.sweep.__main__``) runs it with the report at its end."""
 
 from __future__ import annotations
 
@@ -6,11 +7,11 @@ import argparse
 import dataclasses
 import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from dsmc.esr import records_memory, replay_memory
 from experiments import sweep as package
-from experiments.report import ReportError, build_report
 from experiments.sweep.budget import check_memory, estimate, print_estimate, sharing_factor, space_memory
 from experiments.sweep.calibration import Calibration
 from experiments.sweep.errors import SweepError
@@ -112,7 +113,11 @@ def check_out(out: Path) -> None:
         raise SweepError(f"--out {out} cannot be written: {err.strerror}") from None
 
 
-def main(argv=None) -> int:
+def main(argv=None, report: Callable[[Path], Path] | None = None) -> int:
+    """Run the grid; then, unless ``--no-report``, ``report`` builds the results folder's
+    report (``experiments.report.build_report``, which the entry point passes: the report
+    reads the sweep's folders, so the sweep does not import it). 0, 2 (an ``error:`` line)
+    or 130 (stopped)."""
     args = parse_args(sys.argv[1:] if argv is None else argv)
     try:
         preset = load_preset(args.preset)
@@ -145,10 +150,10 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("\nstopped: run the same command again to resume from the last finished call", file=sys.stderr)
         return 130
-    if not args.no_report:
+    if report is not None and not args.no_report:
         try:
-            path = build_report(args.out)
-        except ReportError as err:
+            path = report(args.out)
+        except SweepError as err:  # the report's errors are SweepErrors too
             print(f"error: {err}", file=sys.stderr)
             return 2
         print(f"report: {path}")
