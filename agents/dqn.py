@@ -121,10 +121,10 @@ class DQNState:
     metrics: LearnerMetrics  # since the last reset_metrics (one jitted call of a run)
 
 
-def replay_capacity(config: DQNConfig, total_episodes: int, max_steps: int) -> int:
+def replay_capacity(config: DQNConfig, episodes: int, max_steps: int) -> int:
     """Transitions the replay holds: ``config.capacity`` (the thesis's 10^8 when unset), no
     more than the run can produce (episodes x max_steps), at least a batch."""
-    most = total_episodes * int(max_steps)
+    most = episodes * int(max_steps)
     return max(min(config.capacity or MAX_CAPACITY, most), config.batch_size)
 
 
@@ -147,13 +147,13 @@ def td_loss(
 
 
 class DQN:
-    """``learner = DQN(env, env_params, config, total_episodes)``; methods are pure."""
+    """``learner = DQN(env, env_params, config, episodes)``; methods are pure."""
 
-    def __init__(self, env: Racetrack, env_params: EnvParams, config: DQNConfig, total_episodes: int):
+    def __init__(self, env: Racetrack, env_params: EnvParams, config: DQNConfig, episodes: int):
         if config.replay is None:
             config = dataclasses.replace(config, replay="uniform")
         self.env, self.env_params, self.config = env, env_params, config
-        self.total_episodes = total_episodes
+        self.episodes = episodes
         self.update_every = config.update_every
         self.act_uniforms = 2
         self.update_words = config.batch_size
@@ -170,7 +170,7 @@ class DQN:
         # the int8 bound: a position lies in [0, side) and a velocity within +-max_speed; the
         # margin keeps pos + vel (the next position rebuilt before its collision check) in range
         self.state_dtype = jnp.int8 if max(height, width) + env.max_speed + 2 < 127 else jnp.int16
-        self.capacity = replay_capacity(config, total_episodes, env_params.max_steps)
+        self.capacity = replay_capacity(config, episodes, env_params.max_steps)
 
     @property
     def replay_bytes(self) -> float:
@@ -257,7 +257,7 @@ class DQN:
             index, prob = rb.sample_proportional(replay, sampling.to_uniform(words))
             if cfg.replay == "td":
                 beta = cfg.beta_start + (1 - cfg.beta_start) * jnp.minimum(
-                    state.episodes / self.total_episodes, 1.0
+                    state.episodes / self.episodes, 1.0
                 )
                 weight = (replay.size * jnp.maximum(prob, 1e-30)) ** -beta
                 weight = weight / weight.max()

@@ -121,7 +121,7 @@ class StepOutput:
     info: dict  # the learner's ``act`` output
     priority: jax.Array  # float32: the start region's replay priority (EPR)
     moved: jax.Array  # bool: the seed moved on this step
-    record: dict  # the finished episode's RECORDS and "at", its index (total: none)
+    record: dict  # the finished episode's RECORDS and "at", its index (past the end: none)
 
 
 @struct.dataclass
@@ -174,7 +174,7 @@ class Spec:
     learner: Learner = struct.field(pytree_node=False)
     observer: Observer | None = struct.field(pytree_node=False)
     block: int | None = struct.field(pytree_node=False)  # episodes between boundaries (None: none)
-    total: int = struct.field(pytree_node=False)  # episodes of the run (the records' length)
+    episodes: int = struct.field(pytree_node=False)  # episodes of the run (the records' length)
 
 
 def fresh_episode(env: Racetrack, starts: Starts, u: jax.Array) -> Episode:
@@ -213,7 +213,7 @@ def init_state(spec: Spec, key: jax.Array, seeds, starts: Starts, observer_init=
             episodes=jnp.int32(0),
             steps=jnp.int32(0),
             due=jnp.bool_(False),
-            records={name: jnp.zeros(spec.total, dtype) for name, dtype in RECORD_DTYPES.items()},
+            records={name: jnp.zeros(spec.episodes, dtype) for name, dtype in RECORD_DTYPES.items()},
         )
 
     return jax.vmap(one)(init_keys, run_keys)
@@ -248,7 +248,7 @@ def seed_step(spec: Spec, s: LoopState, target: jax.Array, u: jax.Array) -> tupl
     ret = ep.ret + ep.discount * reward
     finished = moves & done
     record = {
-        "at": jnp.where(finished, s.episodes, spec.total),  # total: nothing to record (dropped)
+        "at": jnp.where(finished, s.episodes, spec.episodes),  # past the end: nothing to record (dropped)
         "discounted_return": ret,
         "length": next_state.t,
         "outcome": next_state.outcome,

@@ -85,9 +85,9 @@ def gae(delta: jax.Array, cont: jax.Array, discount: float) -> jax.Array:
 
 
 class PPO:
-    def __init__(self, env: Racetrack, env_params: EnvParams, config: PPOConfig, total_episodes: int):
+    def __init__(self, env: Racetrack, env_params: EnvParams, config: PPOConfig, episodes: int):
         self.env, self.env_params, self.config = env, env_params, config
-        self.total_episodes = total_episodes
+        self.episodes = episodes
         self.update_every = config.update_every
         self.act_uniforms = 1
         self.update_words = 0  # full-batch epochs: the update draws nothing

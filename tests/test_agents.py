@@ -81,7 +81,7 @@ def test_dqnpr_learns(env):
 
 @pytest.mark.slow
 def test_ppo_beats_the_random_policy(env):
-    learner = PPO(env, EnvParams(noise_prob=NOISE, random_start=True), PPOConfig(), total_episodes=3000)
+    learner = PPO(env, EnvParams(noise_prob=NOISE, random_start=True), PPOConfig(), episodes=3000)
     _, carry, records = _best_start_grp(_config(3000, seeds=4, learner="ppo"))
     space = dsmc.state_space(env)
     rand = np.random.default_rng(0).integers(0, 9, space.size)
@@ -114,7 +114,7 @@ def test_same_seed_gives_identical_records(env):
 @pytest.mark.slow
 def test_episodes_start_where_the_caller_says_and_priorities_steer_sampling(env):
     params = EnvParams(noise_prob=0.0)
-    learner = DQN(env, params, DQNConfig(batch_size=64, capacity=8192, replay="region"), total_episodes=60)
+    learner = DQN(env, params, DQNConfig(batch_size=64, capacity=8192, replay="region"), episodes=60)
     spec = Spec(env=env, params=params, learner=learner, observer=None, block=None, total=60)
     pos = np.array([[6, 10], [9, 20]], np.int32)
     vel = np.array([[0, 1], [-1, 0]], np.int32)
@@ -233,7 +233,7 @@ def test_replay_rebuilds_next_states_and_checkpoints_only_what_it_holds(env):
         30, random_start=False, noise=0.5, learner="dqnpr", dqn=DQNConfig(batch_size=32, capacity=50_000)
     )
     carry, _ = train(config, jax.random.key(0))
-    learner = DQN(env, params, config.learner_config, total_episodes=30)
+    learner = DQN(env, params, config.learner_config, episodes=30)
     replay = jax.tree.map(lambda x: x[0], carry.learner.replay)
     size = int(replay.size)
     item = rb.gather(replay, env, jnp.arange(size))
@@ -253,7 +253,7 @@ def test_replay_rebuilds_next_states_and_checkpoints_only_what_it_holds(env):
     for got, want in zip(tree_of(restored)[1:], tree_of(carry)[1:], strict=True):  # inner sums rebuilt
         np.testing.assert_allclose(got, want, rtol=1e-5)
     assert learner.capacity == 30 * 100  # no more than the run can produce
-    assert DQN(env, params, DQNConfig(), total_episodes=100_000).capacity == 100_000 * 100  # every transition
+    assert DQN(env, params, DQNConfig(), episodes=100_000).capacity == 100_000 * 100  # every transition
 
 
 def test_rnd_novelty_falls_with_visits_and_stays_high_elsewhere(env):
@@ -347,7 +347,7 @@ def test_dqnpr_sets_a_priority_once_unless_per_refresh(env):
     state = jax.tree.map(lambda x: x[0], carry.learner)
     before = np.asarray(rb.priorities(state.replay))
     for per_refresh, changed in ((False, 0), (True, 1)):
-        refresh = DQN(env, params, dataclasses.replace(config, per_refresh=per_refresh), total_episodes=60)
+        refresh = DQN(env, params, dataclasses.replace(config, per_refresh=per_refresh), episodes=60)
         after = refresh.update(state, jax.random.bits(jax.random.key(5), (32,)), jnp.bool_(True))
         assert int(after.updates) == int(state.updates) + 1  # the gradient step was taken
         moved = (np.asarray(rb.priorities(after.replay)) != before).sum()

@@ -130,7 +130,7 @@ class Run:
             learner=self.learner,
             observer=None if self.hooks is None else self.hooks.observer,
             block=self.block if self.staged else None,
-            total=cfg.episodes,
+            episodes=cfg.episodes,
         )
         on_boundary = None if self.hooks is None else self.hooks.on_boundary
         # the loop state is donated: replay buffers are updated in place, never copied per call

@@ -88,7 +88,7 @@ def loop_cost(env, params, learner, seeds: int, block_episodes: int, per: str = 
     environment step, of the loop; the kernels of one chunk), warmed up so that the buffer
     holds batches; the state is donated, as in real runs. Each call steps until a seed has
     finished ``block_episodes`` more episodes."""
-    spec = Spec(env=env, params=params, learner=learner, observer=None, block=None, total=1)
+    spec = Spec(env=env, params=params, learner=learner, observer=None, block=None, episodes=1)
     holder = {"state": init_state(spec, jax.random.key(4), range(seeds), default_starts(env, params))}
     call = jax.jit(lambda s, t: advance(spec, None, s, t), donate_argnums=0)
     call = call.lower(holder["state"], holder["state"].episodes).compile()  # timed, and counted
@@ -133,9 +133,9 @@ def run(args) -> dict:
     env = Racetrack(load_track(args.map))
     params = EnvParams(noise_prob=args.noise)
     config = DQNConfig(capacity=1 << 20)
-    learner = DQN(env, params, config, total_episodes=100_000)
+    learner = DQN(env, params, config, episodes=100_000)
     n_seeds = 5
-    ppo = PPO(env, params, PPOConfig(), total_episodes=100_000)
+    ppo = PPO(env, params, PPOConfig(), episodes=100_000)
     work = []
     measured = {
         "a": bare_cost(learner, args.updates, None),
