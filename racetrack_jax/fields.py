@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Collection
 
 import jax
 import numpy as np
@@ -93,14 +94,16 @@ class Instance:
 
 @dataclasses.dataclass(frozen=True)
 class Choice:
-    """One of ``options`` (strings); ``optional``: None allowed."""
+    """One of ``options`` (strings; a registry's dict counts its names as they are when a
+    value is checked, so that registering a strategy or learner is one entry); ``optional``:
+    None allowed."""
 
-    options: tuple[str, ...]
+    options: Collection[str]
     optional: bool = False
 
     def check(self, name: str, value) -> None:  # None where optional: skipped by check_fields
         if not isinstance(value, str) or value not in self.options:
-            raise ValueError(f"{name} must be one of {self.options}, got {value!r}")
+            raise ValueError(f"{name} must be one of {tuple(self.options)}, got {value!r}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -39,7 +39,6 @@ LEARNER_KINDS = {
     "dqnpr": LearnerKind(section="dqn", replay="td", psi_min=0.2, build=DQN),
     "ppo": LearnerKind(section="ppo", replay=None, psi_min=0.4, build=PPO),
 }
-LEARNERS = tuple(LEARNER_KINDS)
 
 
 MAX_SEEDS = 1024  # seeds of one run (one vmapped batch)
@@ -52,7 +51,7 @@ RUN_FIELDS = {
     "episodes": Number(1, MAX_EPISODES, whole=True),
     "seeds": Number(1, MAX_SEEDS, whole=True),
     "first_seed": Number(0, INT32_MAX - MAX_SEEDS, whole=True),
-    "learner": Choice(LEARNERS),
+    "learner": Choice(LEARNER_KINDS),  # the registry: one entry adds a learner
     "stage": Instance(StageConfig),
     "dqn": Instance(DQNConfig),
     "ppo": Instance(PPOConfig),

@@ -275,7 +275,7 @@ class FrontierStrategy(RandomStrategy):
         return jnp.full(c.count.shape, NEG).at[pool].set(jnp.where(jnp.isfinite(rank), score, NEG))
 
 
-STRATEGY_CLASSES = {
+STRATEGY_CLASSES = {  # the registry: a strategy is a Strategy subclass and its entry here
     "random": RandomStrategy,
     "crash": CrashStrategy,
     "value": ValueStrategy,

@@ -19,7 +19,6 @@ from racetrack_jax.policy import TablePolicy
 
 METHODS = ("none", "eid", "epr", "eidp", "eprp")
 PROPERTIES = ("grp", "return")
-STRATEGIES = tuple(STRATEGY_CLASSES)  # the thesis's four and the project's frontier
 ENGINES = ("smc", "exact")
 MAX_EPISODES = 10**8  # the most episodes a stage schedule may name (the thesis's runs: 4 x 10^5)
 EIDP_SHARES = ("psi", "joint")
@@ -79,8 +78,10 @@ class StageConfig:
     def __post_init__(self):
         check_fields(self, STAGE_FIELDS)
         if self.restarts:
-            if self.strategy not in STRATEGIES:
-                raise ValueError(f"{self.method} needs strategy in {STRATEGIES}, got {self.strategy!r}")
+            if self.strategy not in STRATEGY_CLASSES:
+                raise ValueError(
+                    f"{self.method} needs strategy in {tuple(STRATEGY_CLASSES)}, got {self.strategy!r}"
+                )
             if self.limit not in LIMITS:
                 raise ValueError(f"{self.method} needs limit in {LIMITS}, got {self.limit!r}")
         elif self.strategy is not None or self.limit is not None:
@@ -142,7 +143,7 @@ class StageConfig:
 STAGE_FIELDS = {
     "method": Choice(METHODS),
     "prop": Choice(PROPERTIES),
-    "strategy": Choice(STRATEGIES, optional=True),
+    "strategy": Choice(STRATEGY_CLASSES, optional=True),  # the registry: one entry adds a strategy
     "limit": Choice(LIMITS, optional=True),
     "W": Number(0, MAX_EPISODES, whole=True),
     "L": Number(1, MAX_EPISODES, whole=True, optional=True),
