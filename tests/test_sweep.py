@@ -43,8 +43,9 @@ def test_presets_expand_to_the_thesis_grids():
 
 
 def test_the_screening_changes_only_its_named_options_against_the_committed_run():
-    """Issue 34's screening compares against thesis-g-best's committed EIDP-G random regions2
-    on hansen-bigger, seed for seed: each agent type differs from it in its options only."""
+    """Issue 34's screenings compare against thesis-g-best's committed EIDP-G random regions2
+    on hansen-bigger and EPRP-G random max on maze, seed for seed: each agent type differs
+    from it in its options only."""
     from experiments.sweep.files import config_changes
     from experiments.sweep.presets import job_record
 
@@ -59,6 +60,17 @@ def test_the_screening_changes_only_its_named_options_against_the_committed_run(
         "EIDP-G random regions2 double": {"dqn.double"},
         "EIDP-G random regions2 layer norm": {"dqn.layer_norm"},
         "EIDP-G frontier regions2 joint double": {"stage.strategy", "stage.eidp_share", "dqn.double"},
+    }
+    on_maze = json.loads(
+        (ROOT / "results/reproduction/EPRP-G_random_max__maze__0.25/config.json").read_text()
+    )
+    changes = {
+        job.agent: {c.split(":")[0] for c in config_changes(on_maze, job_record(job), ignore=("agent",))}
+        for job in build_jobs(load_preset("screen-esr-plus-maze"))
+    }
+    assert changes == {
+        "EPRP-G random max double": {"dqn.double"},
+        "EPRP-G random max layer norm": {"dqn.layer_norm"},
     }
 
 

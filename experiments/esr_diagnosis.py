@@ -1,0 +1,115 @@
+"""What holds a finished run back, from its kept curves (``curves.npz``: every snapshot's
+exact initial GRP per seed, E(J_O) per block) and its summary's optimum: per seed, the best
+snapshot as a share of the optimum, when the start line first passes 0.5 of the optimum,
+whether the best came in the last tenth of training (still rising), and how far the policy
+falls back after it first passed 0.5 (the last tenth's mean, the share of later snapshots
+under a quarter of the optimum):
+
+    python -m experiments.esr_diagnosis results/reproduction [--json FILE]
+
+It reads what ``collect`` keeps, so it runs on the committed results alone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from experiments.sweep.errors import SweepError, command
+from experiments.sweep.files import atomic_write_json
+from experiments.sweep.folder import SweepFolder
+
+HALF, QUARTER = 0.5, 0.25  # shares of the optimum
+
+
+def _first(episodes: np.ndarray, hit: np.ndarray) -> int | None:
+    return int(episodes[np.argmax(hit)]) if hit.any() else None
+
+
+def seed_record(episodes: np.ndarray, grp: np.ndarray, optimum: float) -> dict:
+    """One seed's diagnosis from its snapshots' initial GRP ``grp`` [snapshots] at
+    ``episodes`` (NaN where the seed diverged)."""
+    share = grp / optimum
+    tail = max(1, len(share) // 10)  # the last tenth of the snapshots
+    best = int(np.nanargmax(share)) if np.isfinite(share).any() else 0
+    first_half = _first(episodes, share >= HALF)
+    after = share[episodes > first_half] if first_half is not None else share[:0]
+    return {
+        "best_share": float(np.nanmax(share)) if np.isfinite(share).any() else float("nan"),
+        "best_episode": int(episodes[best]),
+        "first_half_episode": first_half,
+        "first_positive_episode": _first(episodes, share >= 0.01),
+        "best_in_last_tenth": bool(best >= len(share) - tail),
+        "last_tenth_mean_share": float(np.nanmean(share[-tail:])),
+        "after_half_below_quarter": float((after < QUARTER).mean()) if len(after) else None,
+    }
+
+
+def diagnose(folder: Path) -> list[dict]:
+    """One record per finished run of ``folder`` that keeps its curves: agent, map, noise,
+    optimum and each seed's ``seed_record``."""
+    sweep = SweepFolder(folder)
+    out = []
+    for name in sweep.finished():
+        run = sweep.run(name)
+        row, curves = run.summary()["row"], run.read_curves()
+        optimum = float(row.get("optimal_initial_grp", float("nan")))
+        if curves is None or "snapshot_initial_grp" not in curves or not optimum > 0:
+            continue
+        episodes, grp = np.asarray(curves["snapshot_episode"]), np.asarray(curves["snapshot_initial_grp"])
+        seeds = [seed_record(episodes, grp[:, s], optimum) for s in range(grp.shape[1])]
+        out.append({"folder": str(folder), "run": name, "agent": row["agent"], "map": row["map"],
+                    "noise": float(row["noise"]), "optimum": optimum, "episodes": int(row["episodes"]),
+                    "seeds": seeds})  # fmt: skip
+    if not out:
+        raise SweepError(f"{folder} holds no finished run with its curves and optimum")
+    return out
+
+
+def _cell(values: list, fmt: str) -> str:
+    return " / ".join("-" if v is None else fmt.format(v) for v in values)
+
+
+def table(records: list[dict]) -> str:
+    """A markdown table, one line per run, each seed's figures in seed order."""
+    lines = [
+        "| map | noise | agent (folder) | best (share of optimum) | first >= 0.5 (episode) | best in last tenth | "
+        "last-tenth mean | after 0.5: share under 0.25 |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in sorted(records, key=lambda r: (r["map"], r["noise"], r["agent"])):
+        s = r["seeds"]
+        lines.append(
+            f"| {r['map']} | {r['noise']:g} | {r['agent']} ({Path(r['folder']).name}) | "
+            f"{_cell([x['best_share'] for x in s], '{:.2f}')} | "
+            f"{_cell([x['first_half_episode'] for x in s], '{:,}')} | "
+            f"{_cell(['yes' if x['best_in_last_tenth'] else 'no' for x in s], '{}')} | "
+            f"{_cell([x['last_tenth_mean_share'] for x in s], '{:.2f}')} | "
+            f"{_cell([x['after_half_below_quarter'] for x in s], '{:.2f}')} |"
+        )
+    return "\n".join(lines)
+
+
+@command
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(allow_abbrev=False, prog="python -m experiments.esr_diagnosis", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    parser.add_argument(
+        "folders", nargs="+", type=Path, help="results folders (a sweep's --out, or a kept one)"
+    )
+    parser.add_argument("--json", type=Path, help="also write the records to this file")
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    if args.json is not None and args.json.is_dir():
+        raise SweepError(f"--json {args.json} is a folder: name a file")
+    records = [r for folder in args.folders for r in diagnose(folder)]
+    print(table(records))
+    if args.json is not None:
+        atomic_write_json(args.json, records)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,44 @@
+"""The diagnosis of finished runs from their kept curves: each seed's best share of the
+optimum, its first pass of half of it, whether the best came last, and the fall back after."""
+
+import json
+
+import numpy as np
+import pytest
+from sweep_helpers import sweep_main
+
+from experiments.esr_diagnosis import main, seed_record
+from experiments.sweep.files import atomic_savez, atomic_write_json
+
+
+def test_a_seed_record_reads_discovery_and_fall_back_from_the_snapshots():
+    episodes = np.arange(1, 21) * 1000
+    rising = np.r_[np.zeros(14), 0.2, 0.45, 0.5, 0.6, 0.7, 0.8]  # passes half at 17k, best last
+    record = seed_record(episodes, rising, optimum=0.8)
+    assert record["first_half_episode"] == 16_000 and record["first_positive_episode"] == 15_000
+    assert record["best_share"] == pytest.approx(1.0) and record["best_in_last_tenth"]
+    assert record["after_half_below_quarter"] == 0.0
+    lost = np.r_[np.zeros(5), 0.6, 0.7, 0.0, 0.1, np.zeros(11)]  # found at 6k, then lost
+    record = seed_record(episodes, lost, optimum=0.8)
+    assert record["first_half_episode"] == 6_000 and not record["best_in_last_tenth"]
+    assert record["after_half_below_quarter"] == pytest.approx(13 / 14)  # 13 of the 14 later snapshots
+    assert record["last_tenth_mean_share"] == 0.0
+    never = seed_record(episodes, np.zeros(20), optimum=0.8)
+    assert never["first_half_episode"] is None and never["after_half_below_quarter"] is None
+
+
+def test_the_command_tables_every_kept_run_and_refuses_a_folder_without_one(tmp_path):
+    run = tmp_path / "kept" / "EIDP__maze__0.25"
+    run.mkdir(parents=True)
+    row = {"agent": "EIDP", "map": "maze", "noise": 0.25, "episodes": 3000, "optimal_initial_grp": 0.5}
+    atomic_write_json(run / "summary.json", {"row": row, "best_by_seed": {}})
+    grp = np.array([[0.0, 0.1], [0.3, 0.2], [0.1, 0.4]])  # 3 snapshots x 2 seeds
+    atomic_savez(run / "curves.npz", snapshot_episode=np.array([1000, 2000, 3000]), snapshot_initial_grp=grp)
+    out = tmp_path / "causes.json"
+    result = sweep_main(str(tmp_path / "kept"), "--json", str(out), command=main)
+    assert result.returncode == 0, result.stderr
+    assert "| maze | 0.25 | EIDP (kept) | 0.60 / 0.80 | 2,000 / 3,000 |" in result.stdout
+    (record,) = json.loads(out.read_text())
+    assert [s["best_episode"] for s in record["seeds"]] == [2000, 3000]
+    empty = sweep_main(str(tmp_path / "none"), command=main)
+    assert empty.returncode == 2 and "holds no finished run" in empty.stderr
