@@ -32,10 +32,11 @@ from racetrack_jax.render import draw_trajectories, save_figure
 def load_policy(path: Path) -> tuple[Run, object, dict]:
     """The run a finished run folder describes, its best snapshot's greedy policy, and
     which snapshot that is (``seed``, ``episode``)."""
-    if not (path / "config.json").is_file():
-        raise SweepError(f"{path} has no config.json: not a run folder")
     folder = RunFolder(path.parent, path.name)
-    job = job_from_record(folder.stored_config())
+    stored = folder.stored_config()
+    if stored is None:
+        raise SweepError(f"{path} has no config.json: not a run folder")
+    job = job_from_record(stored)
     try:
         run = Run(job.config)
     except ValueError as err:

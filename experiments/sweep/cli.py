@@ -157,7 +157,7 @@ def main(argv=None, report: Callable[[Path], Path] | None = None) -> int:
             print(f"error: {err}", file=sys.stderr)
             return 2
         print(f"report: {path}")
-    print(f"results: {args.out / 'results.csv'} ({len(rows)} runs)")
+    print(f"results: {SweepFolder(args.out).table} ({len(rows)} runs)")
     return 0
 
 
