@@ -429,3 +429,21 @@ def test_the_sweep_ends_with_its_report_unless_told_not_to(tmp_path, finished_ti
         f"report: {out / 'report.md'}" in done.stdout
         and "figures/initial_grp.png" in (out / "report.md").read_text()
     )
+
+
+def test_a_run_file_of_another_configuration_is_refused_by_its_digest(tmp_path, finished_tiny_run):
+    out, job = tmp_path / "out", finished_tiny_run.job
+    shutil.copytree(finished_tiny_run.folder, out / job.slug)
+    run = RunFolder(out, job.slug)
+    assert run.read_curves() is not None and run.summary() is not None  # its own files: read
+    other = RunFolder(tmp_path / "other", job.slug)  # the same run at another learning rate
+    other.path.mkdir(parents=True)
+    record = json.loads(run.file("config.json").read_text())
+    other.write_config({**record, "dqn": {**record["dqn"], "lr": 0.5}})
+    other.write_curves({"episode": np.arange(3)})
+    shutil.copyfile(other.file("curves.npz"), run.file("curves.npz"))  # one file copied in alone
+    with pytest.raises(SweepError, match=r"curves.npz is of another configuration than .*config.json"):
+        run.read_curves()
+    # placement is not configuration: the same run with its seeds sharded reads its files
+    run.write_config({**record, "shard_seeds": True})
+    assert run.summary() is not None and run.read_best() is not None

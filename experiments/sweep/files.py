@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import hashlib
 import io
 import json
 import os
@@ -202,6 +203,16 @@ def _read_by_the_run(flat: dict) -> dict:
         or key in PLACEMENT
     )
     return {k: v for k, v in flat.items() if not skip(k)}
+
+
+def config_digest(record: dict) -> str:
+    """A short hash of the settings a run reads (``config_changes``'s), the same for two
+    records it finds no change between: keys at their default and the track's content are
+    left out, so a key added later with its default leaves old runs' digests as they were."""
+    flat = _flat(json.loads(json.dumps(record)))  # as config.json holds it: lists, not tuples
+    full = _read_by_the_run({k: flat.get(k, DEFAULTS.get(k)) for k in set(flat) | set(DEFAULTS)})
+    kept = {k: v for k, v in full.items() if k != "track_sha1" and (k not in DEFAULTS or v != DEFAULTS[k])}
+    return hashlib.sha256(json.dumps(kept, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 def config_changes(stored: dict, wanted: dict, ignore: tuple[str, ...] = ()) -> list[str]:

@@ -15,6 +15,9 @@
     OUT/RUN/curves.npz, best.npz     the final evaluation's learning curves and heatmaps
     OUT/RUN/policy.npz               the best snapshot's greedy policy (``experiments.watch``)
     OUT/RUN/summary.json             the final evaluation; its presence marks the run finished
+
+Every file a run writes carries the digest of its config.json's settings
+(``files.config_digest``), and a file whose digest is not the folder's is refused when read.
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ from experiments.sweep.files import (
     atomic_write_bytes,
     atomic_write_json,
     config_changes,
+    config_digest,
     decode_checkpoint,
     encode_checkpoint,
     read_json,
@@ -46,6 +50,7 @@ from experiments.sweep.files import (
 )
 from experiments.sweep.progress import LoggedTime, logged_time
 
+DIGEST = "config_digest"  # the key of every run file's configuration digest (files.config_digest)
 CHECKPOINT_MAGIC = b"dsmc-esr checkpoint\n"
 CHECKPOINT_VERSION = 2  # 1: a pickle (checkpoint.pkl)
 CHECKPOINT, OLD_CHECKPOINT = "checkpoint.bin", "checkpoint.pkl"  # .bin: a header, then an .npz
@@ -120,6 +125,32 @@ class RunFolder:
         stored = self.stored_config()
         return [] if stored is None else config_changes(stored, wanted, ignore=("track_sha1",))
 
+    def _digest(self) -> str | None:
+        """The stored configuration's digest (``files.config_digest``), which every file the
+        run writes carries; None without a config.json."""
+        stored = self.stored_config()
+        return None if stored is None else config_digest(stored)
+
+    def _save(self, name: str, **arrays) -> None:
+        digest = self._digest()
+        atomic_savez(self.file(name), **arrays, **({} if digest is None else {DIGEST: np.str_(digest)}))
+
+    def _checked(self, path: Path, carried) -> None:
+        """Refuse a file whose configuration digest is not the folder's config.json's (a file
+        of another run's configuration: copied in, or left from before a change). Files
+        written before the digest existed carry none and are read as they are."""
+        ours = self._digest()
+        if carried is not None and ours is not None and str(carried) != ours:
+            raise SweepError(
+                f"{path} is of another configuration than {self.file('config.json')} (digest {carried}, the "
+                f"config's {ours}); {self.restart_hint}, or copy the run's files together"
+            )
+
+    def _load(self, path: Path) -> dict[str, np.ndarray]:
+        arrays = read_npz(path)
+        self._checked(path, arrays.pop(DIGEST, None))
+        return arrays
+
     @property
     def started(self) -> bool:
         return self.file("config.json").exists()
@@ -140,10 +171,10 @@ class RunFolder:
         arrays["useful_steps"] = np.int64(result.useful_steps)
         arrays["computed_steps"] = np.int64(result.computed_steps)
         arrays |= {f"param{j:03d}": p for j, p in enumerate(result.params)}
-        atomic_savez(self._call(i), **arrays)
+        self._save(self._call(i).name, **arrays)
 
     def read_call(self, i: int) -> CallResult:
-        arrays = read_npz(self._call(i))
+        arrays = self._load(self._call(i))
         pick = lambda prefix: {k[len(prefix) :]: v for k, v in arrays.items() if k.startswith(prefix)}
         params = [arrays[k] for k in sorted(k for k in arrays if k.startswith("param"))]
         return CallResult(
@@ -242,7 +273,10 @@ class RunFolder:
                 to.file(name).unlink(missing_ok=True)
 
     def finish(self, summary: dict) -> None:
-        atomic_write_json(self.file("summary.json"), summary)
+        digest = self._digest()
+        atomic_write_json(
+            self.file("summary.json"), {**summary, **({} if digest is None else {DIGEST: digest})}
+        )
         self.file(CHECKPOINT).unlink(missing_ok=True)  # the summary and the calls hold everything kept
 
     def summary(self) -> dict | None:
@@ -256,27 +290,28 @@ class RunFolder:
         shaped = isinstance(summary, dict) and isinstance(summary.get("row"), dict)
         if not (shaped and isinstance(summary.get("best_by_seed", {}), dict)):
             raise SweepError(f"{path} is no run summary (a row and best_by_seed by seed); {fix}")
+        self._checked(path, summary.pop(DIGEST, None))
         return summary
 
     def write_curves(self, curves: dict) -> None:
-        atomic_savez(self.file("curves.npz"), **{k: np.asarray(v) for k, v in curves.items() if len(v)})
+        self._save("curves.npz", **{k: np.asarray(v) for k, v in curves.items() if len(v)})
 
     def read_curves(self) -> dict[str, np.ndarray] | None:
         path = self.file("curves.npz")
-        return read_npz(path) if path.exists() else None
+        return self._load(path) if path.exists() else None
 
     def write_best(self, **maps) -> None:
-        atomic_savez(self.file("best.npz"), **maps)
+        self._save("best.npz", **maps)
 
     def read_best(self) -> dict[str, np.ndarray] | None:
         path = self.file("best.npz")
-        return read_npz(path) if path.exists() else None
+        return self._load(path) if path.exists() else None
 
     def write_policy(self, policy, seed: int, episode: int) -> None:
         """The best snapshot's greedy policy: its pytree's leaves in order, and which
         snapshot it is."""
         leaves = {f"leaf_{i:03d}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(policy))}
-        atomic_savez(self.file("policy.npz"), seed=np.int64(seed), episode=np.int64(episode), **leaves)
+        self._save("policy.npz", seed=np.int64(seed), episode=np.int64(episode), **leaves)
 
     def read_policy(self, template) -> tuple[object, dict[str, int]]:
         """The kept policy in the structure of ``template`` (any pytree of the same
@@ -289,7 +324,7 @@ class RunFolder:
                 "policy; its call files hold every snapshot (RunFolder.read_call)"
             )
         try:
-            data = read_npz(path)
+            data = self._load(path)
             snapshot = {"seed": int(data.pop("seed")), "episode": int(data.pop("episode"))}
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:
             raise SweepError(f"{path} is corrupt ({err})") from None
