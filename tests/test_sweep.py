@@ -87,6 +87,22 @@ def test_collision_rule_is_a_run_option(tmp_path):
         build_jobs(load_preset(str(preset)))
 
 
+def test_the_memory_check_counts_the_networks_and_their_optimiser(tmp_path):
+    """Wide networks for many seeds: a small replay, but 4 copies (online, target, Adam's two
+    moments) of 2 x 4096^2 weights per seed, about 256 MiB, for 1,000 seeds."""
+    preset = tmp_path / "wide.toml"
+    text = (
+        TINY.read_text().replace("seeds = 2", "seeds = 1000").replace("capacity = 65536", "capacity = 4096")
+    )
+    preset.write_text(text.replace("batch_size = 64", "batch_size = 64\nhidden = [4096, 4096]"))
+    result = sweep_main("--preset", str(preset), "--out", str(tmp_path / "o"), "--dry-run")
+    assert result.returncode == 2, result.stderr[-2000:]
+    need = float(
+        re.search(r"needs ([\d.]+) GiB for its learners \(networks, optimiser, replay\)", result.stderr)[1]
+    )
+    assert need > 240  # 1,000 x (4 x 2 x 4096^2 x 4 bytes): the networks, not the 4,096-slot replay
+
+
 def test_a_grid_that_cannot_fit_in_memory_is_refused_before_it_starts(tmp_path):
     preset = tmp_path / "huge.toml"
     text = TINY.read_text().replace("episodes = 400", "episodes = 100000").replace("capacity = 65536\n", "")
@@ -94,7 +110,7 @@ def test_a_grid_that_cannot_fit_in_memory_is_refused_before_it_starts(tmp_path):
     result = sweep_main("--preset", str(preset), "--out", str(tmp_path / "o"))
     assert result.returncode == 2, result.stderr[-2000:]
     assert re.search(
-        r"error: run DQN__barto-small__0.1 needs [\d.]+ GiB of replay memory and records \(1000 seeds",
+        r"error: run DQN__barto-small__0.1 needs [\d.]+ GiB for its learners \(networks, optimiser, replay\) and records \(1000 seeds",
         result.stderr,
     )
     assert not (tmp_path / "o" / "results.csv").exists() and not list((tmp_path / "o").glob("*/config.json"))
@@ -148,7 +164,7 @@ def test_dry_run_prints_the_grid_and_a_measured_estimate(tmp_path):
             r"estimated ([\d.]+) hours in total on this machine \(([\d.]+) to ([\d.]+)\)", result.stdout
         ).groups(),
     )
-    assert lines[0].split()[-5:] == ["GiB", "hours", "(likely,", "range)", "basis"]  # replay memory per run
+    assert lines[0].split()[-5:] == ["GiB", "hours", "(likely,", "range)", "basis"]  # learner memory per run
     assert re.search(r"memory of the largest run: [\d.]+ GiB", result.stdout)
     assert lines[0].split()[-6:-4] == ["states", "GiB"]  # the exact state space's memory
     assert 0 <= low <= likely <= high

@@ -4,7 +4,7 @@ run's configuration (``config``), the ESR state and its stage hooks (``hooks``),
 driver (``driver``), whole runs as functions (``whole_run``) and the divergence policy
 (``divergence``)."""
 
-from dsmc.esr.config import RunConfig, records_memory, replay_memory
+from dsmc.esr.config import RunConfig, learner_memory, records_memory
 from dsmc.esr.divergence import DivergenceError, diverged, watch_divergence
 from dsmc.esr.driver import Call, CallResult, Checkpoint, Run, RunState
 from dsmc.esr.stages import StageConfig
@@ -20,8 +20,8 @@ __all__ = [
     "RunState",
     "StageConfig",
     "diverged",
+    "learner_memory",
     "records_memory",
-    "replay_memory",
     "seed_policy",
     "start_grp_curves",
     "stored_policy",

@@ -5,8 +5,10 @@ replay a method needs, the replay's memory)."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 
+import jax
 import numpy as np
 
 from agents.dqn import DQN, DQNConfig
@@ -184,12 +186,21 @@ class RunConfig:
         return self.kind.build(env, env_params, self.learner_config, self.episodes)
 
 
-def replay_memory(config: RunConfig) -> float:
-    """Bytes of replay memory of a whole run (every seed), without building the run."""
-    if config.kind.replay is None:
-        return 0.0
-    env = Racetrack(load_track(config.map))
-    return config.seeds * config.build_learner(env, config.env_params).replay_bytes
+def learner_memory(config: RunConfig) -> float:
+    """Bytes of every seed's learner state, without allocating it: its networks, their
+    optimiser moments and target copies, and its replay buffers, from the shapes of the
+    learner's ``init`` (``jax.eval_shape``: traced, not run)."""
+    return config.seeds * _seed_state_bytes(
+        config.map, config.learner, config.learner_config, config.episodes, config.max_steps
+    )
+
+
+@functools.lru_cache(maxsize=256)  # a grid's agent types share a few learner configurations
+def _seed_state_bytes(map_name: str, learner: str, learner_config, episodes: int, max_steps: int) -> float:
+    env = Racetrack(load_track(map_name))
+    built = LEARNER_KINDS[learner].build(env, EnvParams(max_steps=max_steps), learner_config, episodes)
+    shapes = jax.eval_shape(built.init, jax.random.key(0))
+    return float(sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(shapes) if hasattr(x, "dtype")))
 
 
 def records_memory(config: RunConfig) -> float:

@@ -295,19 +295,20 @@ def space_memory(job: Job, final_eval: str) -> float:
     return float(dsmc.state_space_bytes(Racetrack(load_track(job.config.map))))
 
 
-def check_memory(jobs: list[Job], replay: list[float], space: list[float]) -> None:
+def check_memory(jobs: list[Job], learners: list[float], space: list[float]) -> None:
     """Refuse, before the first episode, a grid with a run that cannot fit this machine's
-    memory: its replay buffers and per-episode records (``replay``), at a checkpoint a host
-    copy of them (twice that), and the exact state space must fit in 80% of it. Runs run one at a time (per
-    process), so the largest run counts."""
+    memory: its learners' state (networks, optimiser moments, replay buffers) and per-episode
+    records (``learners``), at a checkpoint a host copy of them (twice that), and the exact
+    state space must fit in 80% of it. Runs run one at a time (per process), so the largest
+    run counts."""
     limit = 0.8 * physical_memory()
-    for job, need, states in zip(jobs, replay, space, strict=True):
+    for job, need, states in zip(jobs, learners, space, strict=True):
         if 2 * need + states > limit:
             fix = "set a smaller [dqn] capacity (a FIFO ring), fewer episodes or fewer seeds"
             if states > limit / 2:
                 fix = "this map's exact state space is too large for ESR or --final-eval exact; use --final-eval smc with a plain method"
             raise SweepError(
-                f"run {job.slug} needs {need / 2**30:.1f} GiB of replay memory and records ({job.config.seeds} seeds; twice "
+                f"run {job.slug} needs {need / 2**30:.1f} GiB for its learners (networks, optimiser, replay) and records ({job.config.seeds} seeds; twice "
                 f"that at a checkpoint) and {states / 2**30:.1f} GiB for the exact state space, more than this "
                 f"machine's {limit / 2**30:.1f} GiB allow: {fix}"
             )
@@ -324,13 +325,13 @@ def print_estimate(
     """The grid's table and totals, and with ``n_jobs`` at once the grid's wall time: a
     probed run ``factor`` (``sharing_factor``) times as long as alone, a calibrated one as
     long as its committed run took (they ran two at once on 2 cores)."""
-    head = f"{'agent':<44} {'map':<16} {'seeds':>5} {'episodes':>9} {'replay GiB':>10} {'states GiB':>10}"
+    head = f"{'agent':<44} {'map':<16} {'seeds':>5} {'episodes':>9} {'learner GiB':>11} {'states GiB':>10}"
     print(f"{head} {'hours (likely, range)':>24}  basis")
     for job, cost, need, states in zip(jobs, costs, memory, space, strict=True):
         hours = f"{cost.likely / 3600:.2f} ({cost.low / 3600:.2f}-{cost.high / 3600:.2f})"
         print(
             f"{job.agent:<44} {job.map:<16} {job.config.seeds:>5} {job.config.episodes:>9} "
-            f"{need / 2**30:>10.2f} {states / 2**30:>10.2f} {hours:>24}  {cost.basis}"
+            f"{need / 2**30:>11.2f} {states / 2**30:>10.2f} {hours:>24}  {cost.basis}"
         )
     likely, low, high = (sum(getattr(c, f) for c in costs) / 3600 for f in ("likely", "low", "high"))
     print(

@@ -10,7 +10,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from dsmc.esr import records_memory, replay_memory
+from dsmc.esr import learner_memory, records_memory
 from experiments import sweep as package
 from experiments.sweep.budget import check_memory, estimate, print_estimate, sharing_factor, space_memory
 from experiments.sweep.calibration import Calibration
@@ -130,7 +130,7 @@ def main(argv=None, report: Callable[[Path], Path] | None = None) -> int:
         if placed:
             jobs = [dataclasses.replace(j, config=dataclasses.replace(j.config, **placed)) for j in jobs]
         grid = {"preset": args.preset, "jobs": {j.slug: job_record(j) for j in jobs}}
-        memory = [replay_memory(j.config) + records_memory(j.config) for j in jobs]
+        memory = [learner_memory(j.config) + records_memory(j.config) for j in jobs]
         space = [space_memory(j, args.final_eval) for j in jobs]
         check_memory(jobs, memory, space)
         if args.dry_run:
