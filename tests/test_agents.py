@@ -115,7 +115,7 @@ def test_same_seed_gives_identical_records(env):
 def test_episodes_start_where_the_caller_says_and_priorities_steer_sampling(env):
     params = EnvParams(noise_prob=0.0)
     learner = DQN(env, params, DQNConfig(batch_size=64, capacity=8192, replay="region"), episodes=60)
-    spec = Spec(env=env, params=params, learner=learner, observer=None, block=None, total=60)
+    spec = Spec(env=env, params=params, learner=learner, observer=None, block=None, episodes=60)
     pos = np.array([[6, 10], [9, 20]], np.int32)
     vel = np.array([[0, 1], [-1, 0]], np.int32)
     starts = make_starts(pos, vel, [0.5, 0.5], [1.0, 0.0])

@@ -370,6 +370,10 @@ def test_collect_refuses_clashing_runs_and_keeps_no_stale_file(tmp_path, finishe
     config = json.loads((tmp_path / "b" / slug / "config.json").read_text())
     config["dqn"]["lr"] = 0.5
     (tmp_path / "b" / slug / "config.json").write_text(json.dumps(config))
+    other = RunFolder(tmp_path / "b", slug)
+    with pytest.raises(SweepError, match=r"summary.json is of another configuration than"):
+        other.summary()  # its files carry the digest of the configuration they were written under
+    other.finish(json.loads(other.file("summary.json").read_text()))  # as a run of lr 0.5 writes it
     with pytest.raises(SweepError, match=r"holds the run .* of another configuration \(dqn.lr"):
         collect([tmp_path / "b"], tmp_path / "kept")
 
