@@ -81,12 +81,17 @@ def test_ray_executor_on_a_local_cluster(tmp_path):
     try:
         address = context.address_info["address"]
         out = tmp_path / "ray"
-        on_ray = ["--preset", str(TINY), "--out", str(out), "--executor", "ray", "--address", address]
+        dqn_only = tmp_path / "dqn.toml"  # the executor's part is the same for any run: the cheapest
+        dqn_only.write_text(
+            TINY.read_text().split("[[agents]]")[0]
+            + '[[agents]]\nname = "DQN"\nlearner = "dqn"\nmethod = "none"\n'
+        )
+        on_ray = ["--preset", str(dqn_only), "--out", str(out), "--executor", "ray", "--address", address]
         on_ray += ["--no-report", "--episodes", "200"]
         result = sweep_process(*on_ray, timeout=1200)  # Ray starts slowly on a loaded machine
         assert result.returncode == 0, result.stderr[-3000:]
         rows = csv_rows(out / "results.csv")
-        assert [r["agent"] for r in rows] == ["DQN", "EIDP-G crash single"]
+        assert [r["agent"] for r in rows] == ["DQN"]
         for run in out.glob("*/summary.json"):  # each run executed in a Ray worker process
             process = json.loads(run.read_text())["process"]
             assert process["ray_node"] and process["ray_worker"] and process["pid"] != os.getpid()
