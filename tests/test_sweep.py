@@ -42,33 +42,30 @@ def test_presets_expand_to_the_thesis_grids():
     assert {j.config.stage.limit for j in hansen if j.config.stage.restarts} == {"regions2"}
 
 
+def _changed_keys(committed_run: str, preset: str) -> dict[str, set[str]]:
+    """Per agent type of ``preset``, the config keys in which it differs from the committed
+    run ``committed_run`` of ``results/reproduction``."""
+    from experiments.sweep.files import config_changes
+    from experiments.sweep.presets import job_record
+
+    stored = json.loads((ROOT / "results/reproduction" / committed_run / "config.json").read_text())
+    return {
+        job.agent: {c.split(":")[0] for c in config_changes(stored, job_record(job), ignore=("agent",))}
+        for job in build_jobs(load_preset(preset))
+    }
+
+
 def test_the_screening_changes_only_its_named_options_against_the_committed_run():
     """Issue 34's screenings compare against thesis-g-best's committed EIDP-G random regions2
     on hansen-bigger and EPRP-G random max on maze, seed for seed: each agent type differs
     from it in its options only."""
-    from experiments.sweep.files import config_changes
-    from experiments.sweep.presets import job_record
-
-    committed = ROOT / "results/reproduction/EIDP-G_random_regions2__hansen-bigger__0.25/config.json"
-    stored = json.loads(committed.read_text())
-    changes = {
-        job.agent: {c.split(":")[0] for c in config_changes(stored, job_record(job), ignore=("agent",))}
-        for job in build_jobs(load_preset("screen-esr-plus"))
-    }
-    assert changes == {
+    assert _changed_keys("EIDP-G_random_regions2__hansen-bigger__0.25", "screen-esr-plus") == {
         "EIDP-G frontier regions2": {"stage.strategy"},
         "EIDP-G random regions2 double": {"dqn.double"},
         "EIDP-G random regions2 layer norm": {"dqn.layer_norm"},
         "EIDP-G frontier regions2 joint double": {"stage.strategy", "stage.eidp_share", "dqn.double"},
     }
-    on_maze = json.loads(
-        (ROOT / "results/reproduction/EPRP-G_random_max__maze__0.25/config.json").read_text()
-    )
-    changes = {
-        job.agent: {c.split(":")[0] for c in config_changes(on_maze, job_record(job), ignore=("agent",))}
-        for job in build_jobs(load_preset("screen-esr-plus-maze"))
-    }
-    assert changes == {
+    assert _changed_keys("EPRP-G_random_max__maze__0.25", "screen-esr-plus-maze") == {
         "EPRP-G random max double": {"dqn.double"},
         "EPRP-G random max layer norm": {"dqn.layer_norm"},
     }
