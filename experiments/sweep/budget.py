@@ -19,17 +19,12 @@ import dsmc
 from agents.dqn import replay_capacity
 from dsmc.esr import Run, seed_policy
 from dsmc.smc import DEFAULT_CHUNK
-from experiments.sweep.calibration import RESULTS, Calibration, Estimate
+from experiments.sweep.calibration import Calibration, Estimate, committed_folders
 from experiments.sweep.errors import SweepError
 from experiments.sweep.executors import _die_with_parent
 from experiments.sweep.folder import RunFolder, SweepFolder
 from experiments.sweep.presets import Job, job_record
 from racetrack_jax import Racetrack, load_track
-
-
-def committed_folders() -> list[Path]:
-    """The results folders kept in the repository (each holds a ``sweep.json``)."""
-    return [grid.parent for grid in sorted(RESULTS.rglob("sweep.json"))]
 
 
 def finished_lengths(folders: list[Path]) -> dict[tuple, float]:

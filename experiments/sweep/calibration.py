@@ -73,12 +73,17 @@ class Measured:
         return train + evaluation
 
 
+def committed_folders(root: Path = RESULTS) -> list[Path]:
+    """The results folders under ``root`` (each holds a ``sweep.json``)."""
+    return [grid.parent for grid in sorted(root.rglob("sweep.json"))]
+
+
 def committed_runs(root: Path = RESULTS) -> list[Measured]:
-    """Every finished run under ``root`` (any results folder: one with a ``sweep.json``) whose
-    log shows its time; runs whose files are unreadable are left out."""
+    """Every finished run of ``committed_folders(root)`` whose log shows its time; runs whose
+    files are unreadable are left out."""
     runs = []
-    for grid in sorted(root.rglob("sweep.json")):
-        sweep = SweepFolder(grid.parent)
+    for folder in committed_folders(root):
+        sweep = SweepFolder(folder)
         for slug in sweep.finished():
             run = sweep.run(slug)
             try:
