@@ -40,5 +40,7 @@ def test_the_command_tables_every_kept_run_and_refuses_a_folder_without_one(tmp_
     assert "| maze | 0.25 | EIDP (kept) | 0.60 / 0.80 | 2,000 / 3,000 |" in result.stdout
     (record,) = json.loads(out.read_text())
     assert [s["best_episode"] for s in record["seeds"]] == [2000, 3000]
+    folder = sweep_main(str(tmp_path / "kept"), "--json", str(tmp_path), command=main)
+    assert folder.returncode == 2 and "is a folder: name a file" in folder.stderr
     empty = sweep_main(str(tmp_path / "none"), command=main)
     assert empty.returncode == 2 and "holds no finished run" in empty.stderr
