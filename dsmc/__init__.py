@@ -9,13 +9,14 @@ from dsmc.exact import (
     OptimalValues,
     StateSpace,
     exact,
+    mixed_policy_values,
     optimal,
     policy_values,
     state_space,
     state_space_bytes,
 )
 from dsmc.smc import EvalResult, evaluate, free_states, given_states, rollout_sums, start_states
-from racetrack_jax.policy import FunctionPolicy, GreedyPolicy, TablePolicy, TimedTablePolicy
+from racetrack_jax.policy import FunctionPolicy, GreedyPolicy, SampledPolicy, TablePolicy, TimedTablePolicy
 
 __all__ = [
     "EvalResult",
@@ -23,6 +24,7 @@ __all__ = [
     "FunctionPolicy",
     "GreedyPolicy",
     "OptimalValues",
+    "SampledPolicy",
     "StateSpace",
     "TablePolicy",
     "TimedTablePolicy",
@@ -31,6 +33,7 @@ __all__ = [
     "free_states",
     "given_states",
     "hoeffding_half_width",
+    "mixed_policy_values",
     "optimal",
     "policy_values",
     "rollout_sums",

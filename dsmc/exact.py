@@ -29,7 +29,7 @@ from racetrack_jax import (
     dense_state_index,
     standing_still_reward,
 )
-from racetrack_jax.policy import TablePolicy, TimedTablePolicy, as_policy, is_timed
+from racetrack_jax.policy import TablePolicy, TimedTablePolicy, as_policy, is_stochastic, is_timed
 
 _UNCOVERED = -2  # a running successor outside the velocity range of the dense index
 
@@ -255,6 +255,32 @@ def policy_values(succ, outcome, actions, params: EnvParams):
     return grp, ret, jnp.maximum(ret_sq - ret**2, 0.0)
 
 
+def mixed_policy_values(succ, outcome, probs, params: EnvParams):
+    """``policy_values`` of a stochastic stationary policy: ``probs`` float32[S, 9], the
+    probability of each action per state (``SampledPolicy``). A move takes action a with
+    probability (1 - noise_prob) * probs[s, a] and the no-op with noise_prob, so each of
+    GRP, E[G] and E[G^2] is that mixture of the moves' values (all three are linear in the
+    move probabilities)."""
+    n_states = succ.shape[0]
+    rows = jnp.arange(n_states)[:, None]
+    acts = jnp.broadcast_to(jnp.arange(N_ACTIONS), (n_states, N_ACTIONS))
+    noop = jnp.full((n_states, 1), NOOP_ACTION)
+    weight = (1.0 - params.noise_prob) * probs  # [S, 9]: the chosen action's moves
+    acts_out, acts_succ = outcome[rows, acts], succ[rows, acts]
+    noop_out, noop_succ = outcome[rows, noop], succ[rows, noop]
+
+    def backward(k, values):
+        moves = _move_values(acts_out, acts_succ, rows, *values, k == 0, params)
+        noise = _move_values(noop_out, noop_succ, rows, *values, k == 0, params)
+        return tuple(
+            (weight * m).sum(-1) + params.noise_prob * n[:, 0] for m, n in zip(moves, noise, strict=True)
+        )
+
+    zeros = jnp.zeros(n_states)
+    grp, ret, ret_sq = jax.lax.fori_loop(0, params.max_steps, backward, (zeros, zeros, zeros))
+    return grp, ret, jnp.maximum(ret_sq - ret**2, 0.0)
+
+
 def policy_actions(policy, obs: jax.Array) -> jax.Array:
     """The actions of ``policy`` at every state of ``obs``: int32[S], or int32[T, S] for a
     time-indexed policy."""
@@ -265,12 +291,19 @@ def policy_actions(policy, obs: jax.Array) -> jax.Array:
 
 _actions_jit = jax.jit(policy_actions)
 _values_jit = jax.jit(policy_values)
+_mixed_values_jit = jax.jit(mixed_policy_values)
 
 
 def exact(env: Racetrack, params: EnvParams, policy) -> ExactValues:
     """Exact GRP, expected discounted return and return variance of ``policy`` from every
-    state reachable from rest (a fresh episode of at most max_steps steps from each)."""
+    state reachable from rest (a fresh episode of at most max_steps steps from each).
+    ``policy`` is deterministic (actions) or a ``SampledPolicy`` (action probabilities)."""
     space = state_space(env, params.collision)
+    if is_stochastic(policy):
+        probs = jax.jit(lambda p, obs: p.probabilities(obs))(policy, space.observations())
+        succ, outcome = jnp.asarray(space.succ), jnp.asarray(space.outcome)
+        grp, ret, var = _mixed_values_jit(succ, outcome, probs, params)
+        return ExactValues(grp=grp, ret=ret, var=var, index=space.index)
     actions = _actions_jit(as_policy(policy), space.observations())
     bad = np.asarray((actions < 0) | (actions >= N_ACTIONS))
     if bad.any():

@@ -25,7 +25,7 @@ from racetrack_jax import (
     prng,
     standing_still_reward,
 )
-from racetrack_jax.policy import act, as_policy, is_timed
+from racetrack_jax.policy import act, as_policy, is_stochastic, is_timed
 
 METRICS = ("grp", "return")
 DEFAULT_CHUNK = 1 << 13
@@ -243,6 +243,10 @@ def evaluate(
         raise ValueError(f"chunk must be at least 1, got {chunk}")
     if batch is not None and batch < 1:
         raise ValueError(f"batch must be at least 1, got {batch}")
+    if is_stochastic(policy):
+        raise ValueError(
+            "DSMC's rollouts evaluate deterministic policies; dsmc.exact evaluates a SampledPolicy"
+        )
     pos, vel = given_states(env, pos, vel)
     policy, n_states = as_policy(policy), pos.shape[0]
     if batch is None or batch >= n_states:

@@ -23,6 +23,10 @@ COMMANDS = {
     "start-cells": ("experiments.start_cells", "each run's best snapshot start cell by start cell"),
     "goal-episodes": ("experiments.goal_episodes", "each seed's goal episodes from a run's call files"),
     "esr-diagnosis": ("experiments.esr_diagnosis", "what holds finished runs back, from their kept curves"),
+    "ppo-diagnosis": (
+        "experiments.ppo_diagnosis",
+        "a PPO run's greedy against sampled policy, critic against bounds",
+    ),
     "watch": ("experiments.watch", "load a finished run's best policy, play and draw its episodes"),
     "scaling": ("experiments.scaling", "the scaling learning experiment"),
 }

@@ -21,7 +21,7 @@ from racetrack_jax.env import (
     standing_still_reward,
     transition_reward,
 )
-from racetrack_jax.policy import FunctionPolicy, GreedyPolicy, TablePolicy, TimedTablePolicy
+from racetrack_jax.policy import FunctionPolicy, GreedyPolicy, SampledPolicy, TablePolicy, TimedTablePolicy
 from racetrack_jax.track import Track, TrackError, load_track, shipped_maps
 
 __all__ = [
@@ -39,6 +39,7 @@ __all__ = [
     "EnvParams",
     "FunctionPolicy",
     "GreedyPolicy",
+    "SampledPolicy",
     "TablePolicy",
     "TimedTablePolicy",
     "EnvState",

@@ -32,6 +32,32 @@ class GreedyPolicy:
 
 
 @struct.dataclass
+class SampledPolicy:
+    """The stochastic policy softmax(``apply_fn(params, obs)``): a PPO actor as it acts in
+    training, where ``GreedyPolicy`` of the same logits is its argmax. ``probabilities(obs)
+    -> float32[..., 9]``; ``dsmc.exact`` evaluates it exactly (the chain's moves mixed by
+    these probabilities). It is not callable on observations: DSMC's rollouts and the
+    training loop's stages take deterministic policies."""
+
+    apply_fn: Callable = struct.field(pytree_node=False)
+    params: Any
+    stochastic = True
+
+    @classmethod
+    def of(cls, greedy: GreedyPolicy) -> SampledPolicy:
+        """The sampled policy of a greedy policy's logits (a stored PPO snapshot)."""
+        return cls(apply_fn=greedy.apply_fn, params=greedy.params)
+
+    def probabilities(self, obs: jax.Array) -> jax.Array:
+        return jax.nn.softmax(self.apply_fn(self.params, obs), axis=-1)
+
+
+def is_stochastic(policy) -> bool:
+    """Whether ``policy`` gives action probabilities (``SampledPolicy``) instead of actions."""
+    return getattr(policy, "stochastic", False)
+
+
+@struct.dataclass
 class TablePolicy:
     """An action per state of a state space (``dsmc.exact.StateSpace``: ``index`` maps
     (pos, vel) to a state index, -1 outside); no-op elsewhere."""
@@ -83,7 +109,7 @@ class FunctionPolicy:
 
 def as_policy(policy) -> Any:
     """Policies from this module pass through; a bare function becomes a FunctionPolicy."""
-    if isinstance(policy, GreedyPolicy | TablePolicy | TimedTablePolicy | FunctionPolicy):
+    if isinstance(policy, GreedyPolicy | SampledPolicy | TablePolicy | TimedTablePolicy | FunctionPolicy):
         return policy
     if callable(policy):
         return FunctionPolicy(fn=policy)

@@ -88,6 +88,56 @@ def test_exact_equals_brute_force_on_a_tiny_track(penalize):
     assert np.isnan(float(values.grp_at(np.array([0, 0]), np.array([0, 0]))))  # a wall cell
 
 
+def _sampled_paths(step, params, probs_of, state, t, horizon, prob=1.0, ret=0.0):
+    """(probability, goal, return) of every path of a stochastic policy: each step branches
+    over the 9 actions (by ``probs_of`` of the state) and over the noise."""
+    if bool(state.done) or t == horizon:
+        return [(prob, int(state.outcome) == GOAL_REACHED, ret)]
+    probs = np.asarray(probs_of(state))
+    paths = []
+    for action in range(9):
+        for noisy, p_noise in ((False, 1 - params.noise_prob), (True, params.noise_prob)):
+            if probs[action] * p_noise == 0:
+                continue
+            _, nxt, reward, _, _ = step(state, jnp.int32(action), jnp.bool_(noisy), params)
+            paths += _sampled_paths(
+                step, params, probs_of, nxt, t + 1, horizon, prob * probs[action] * p_noise,
+                ret + GAMMA**t * float(reward),
+            )  # fmt: skip
+    return paths
+
+
+def test_exact_of_a_sampled_policy_equals_its_paths_and_a_peaked_one_the_greedy():
+    """A SampledPolicy (softmax of logits) is evaluated exactly: its GRP, return and variance
+    equal the enumeration of every action and noise path; with one logit far above the
+    rest it is its greedy policy."""
+    env = Racetrack(_hand_track())
+    params = EnvParams(noise_prob=0.3, max_steps=3, step_reward=-1.0)
+    weights = jnp.asarray(np.random.default_rng(1).normal(size=(4, 9)), jnp.float32)
+    apply = lambda w, obs: obs[..., :4] @ w
+    sampled = dsmc.SampledPolicy(apply_fn=apply, params=weights)
+    values = dsmc.exact(env, params, sampled)
+    space = state_space(env)
+    probs_of = jax.jit(lambda state: sampled.probabilities(env.get_obs(state)))
+    step = jax.jit(env.step_with_noise)
+    for s in np.random.default_rng(0).choice(space.size, 5, replace=False):
+        _, state = env.reset_to(jnp.asarray(space.pos[s]), jnp.asarray(space.vel[s]))
+        paths = _sampled_paths(step, params, probs_of, state, 0, params.max_steps)
+        p, goal, ret = (np.array(column, float) for column in zip(*paths, strict=True))
+        assert abs(p.sum() - 1) < 1e-5
+        mean = (p * ret).sum()
+        want = ((p * goal).sum(), mean, (p * (ret - mean) ** 2).sum())
+        got = [f(space.pos[s], space.vel[s]) for f in (values.grp_at, values.return_at, values.var_at)]
+        np.testing.assert_allclose(np.array(got, float), want, rtol=1e-4, atol=1e-4)
+    peaked = dsmc.SampledPolicy(apply_fn=apply, params=weights * 1e4)
+    greedy = dsmc.exact(env, params, GreedyPolicy(apply_fn=apply, params=weights))
+    np.testing.assert_allclose(dsmc.exact(env, params, peaked).grp, greedy.grp, atol=1e-5)
+    assert not np.allclose(values.grp, greedy.grp, atol=1e-3)  # sampling is another chain
+    pos, vel = dsmc.start_states(env)
+    with pytest.raises(ValueError, match="deterministic policies"):
+        dsmc.evaluate(env, params, sampled, pos, vel, jax.random.key(0), runs=10)
+
+
 def test_optimal_dominates_and_its_policy_attains_the_optimal_return():
     env = Racetrack(load_track("barto-small"))
     params = EnvParams(noise_prob=0.1)

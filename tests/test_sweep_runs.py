@@ -75,8 +75,11 @@ def test_sweep_resumes_after_sigkill_with_the_same_table(tmp_path):
 
 
 @pytest.mark.slow
-def test_ray_executor_on_a_local_cluster(tmp_path):
+def test_ray_executor_on_a_local_cluster(tmp_path, monkeypatch):
     ray = pytest.importorskip("ray")
+    # Ray starts its workers at niceness 15: beside the other test worker the run got a few
+    # per cent of a core (478 s in the suite; 106 s at niceness 0 beside two training runs)
+    monkeypatch.setenv("RAY_worker_niceness", "0")
     context = ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         address = context.address_info["address"]
