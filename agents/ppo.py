@@ -25,7 +25,13 @@ class PPOConfig:
     """Appendix A.1 defaults: K = 4, M = 4, clip 0.2, GAE lambda 0.9, gamma 0.99, Adam
     actor 5e-4 and critic 1e-3, entropy weight 1e-3. ``cap_terminal`` (default on, as for
     DQN): the step-cap transition is terminal, no bootstrap from its next state (the thesis:
-    after 100 steps the agent "earns a reward of 0, and the episode ends")."""
+    after 100 steps the agent "earns a reward of 0, and the episode ends").
+
+    ``normalize_advantages`` (the project's option, off by default as Algorithm 4 has none):
+    each update's advantages standardised over its valid steps, as Stable-Baselines3 and
+    CleanRL do per minibatch. The returns here reach 100, so raw advantages dwarf the
+    entropy bonus (weight 1e-3): at the thesis's settings the actor's entropy at the start
+    cells is 0.000 nats within 2,000 episodes on river-deadend (``experiments.ppo_diagnosis``)."""
 
     actor_lr: float = 5e-4
     critic_lr: float = 1e-3
@@ -38,6 +44,7 @@ class PPOConfig:
     hidden: tuple[int, ...] = (64, 64)
     scale_inputs: bool = True  # PPO learned clearly worse on raw features (docs/measurements.md)
     cap_terminal: bool = True
+    normalize_advantages: bool = False
 
     def __post_init__(self):
         check_fields(self, PPO_FIELDS)
@@ -55,6 +62,7 @@ PPO_FIELDS = {
     "hidden": Sizes(1, MAX_WIDTH),
     "scale_inputs": Flag(),
     "cap_terminal": Flag(),
+    "normalize_advantages": Flag(),
 }
 
 
@@ -157,6 +165,10 @@ class PPO:
         advantage = gae(delta, cont, cfg.gamma * cfg.gae_lambda)
         returns = advantage + value
         weight = valid / jnp.maximum(valid.sum(), 1.0)
+        if cfg.normalize_advantages:  # static: the config is part of the compiled program
+            mean = jnp.sum(weight * advantage)
+            std = jnp.sqrt(jnp.sum(weight * (advantage - mean) ** 2))
+            advantage = (advantage - mean) / (std + 1e-8) * valid
 
         def actor_loss(params):
             logits = self.actor.apply(params, obs)

@@ -13,6 +13,10 @@ The critic: each call's max |V(s)| over the states of its rollouts (``q_abs_max`
 the bound on any discounted return of the task (``return_bound``). A value above it is no
 estimate of a return: an overshooting critic feeds too large advantages to the actor.
 
+How far the actor has turned deterministic: the entropy of its action distribution at the
+start cells, in nats (ln 9 = 2.197 for a uniform choice; 0 for one action): a policy that
+samples what its argmax does explores no more than the greedy one.
+
 It reads the run's call files (the sweep's run folder, not a kept results folder).
 """
 
@@ -33,6 +37,9 @@ from experiments.sweep.files import atomic_write_json
 from experiments.sweep.folder import RunFolder
 from experiments.sweep.presets import job_from_record
 
+# the record's per-snapshot arrays, each [seeds][snapshots]
+SNAPSHOT_ARRAYS = ("greedy_initial", "sampled_initial", "greedy_global", "sampled_global", "start_entropy")
+
 
 def return_bound(params) -> float:
     """The largest |discounted return| of any episode: a terminal reward, or the step
@@ -51,7 +58,8 @@ def snapshot_values(run: Run, folder: RunFolder, seeds: list[int]) -> dict:
     template = seed_policy(run.learner, run.all_seeds(run.init(jax.random.key(0))).learner, 0)
     start = jnp.asarray(run.original_pos)
     free, rest = dsmc.free_states(run.env)
-    values = {"greedy_initial": [], "sampled_initial": [], "greedy_global": [], "sampled_global": []}
+    values = {key: [] for key in SNAPSHOT_ARRAYS}
+    start_obs = run.env.observation(start, jnp.zeros_like(start))
     q_abs_max, call_end = [], []
     for i, call in enumerate(plan):
         result = folder.read_call(i)
@@ -62,7 +70,10 @@ def snapshot_values(run: Run, folder: RunFolder, seeds: list[int]) -> dict:
         rows = {key: [] for key in values}
         for s in seeds:
             greedy = stored_policy(template, result.params, s)
-            for kind, policy in (("greedy", greedy), ("sampled", dsmc.SampledPolicy.of(greedy))):
+            sampled = dsmc.SampledPolicy.of(greedy)
+            probs = np.asarray(sampled.probabilities(start_obs))
+            rows["start_entropy"].append(float(-(probs * np.log(np.maximum(probs, 1e-30))).sum(-1).mean()))
+            for kind, policy in (("greedy", greedy), ("sampled", sampled)):
                 table = dsmc.exact(run.env, run.env_params, policy)
                 rows[f"{kind}_initial"].append(float(table.grp_at(start, jnp.zeros_like(start)).mean()))
                 rows[f"{kind}_global"].append(float(table.grp_at(free, rest).mean()))
@@ -102,6 +113,10 @@ def measure(run: Run, folder: RunFolder) -> dict:
                 "last_initial_grp": float(v[f"{kind}_initial"][-1, j]),
                 "last_global_grp": float(v[f"{kind}_global"][-1, j]),
             }
+        record["start_entropy"] = {
+            "first": float(v["start_entropy"][0, j]),
+            "last": float(v["start_entropy"][-1, j]),
+        }
         above = np.flatnonzero(v["q_abs_max"][:, j] > bound)
         record["critic"] = {
             "max_abs_value": float(v["q_abs_max"][:, j].max()),
@@ -113,10 +128,7 @@ def measure(run: Run, folder: RunFolder) -> dict:
         "return_bound": bound,
         "seeds": per_seed,
         "episodes": v["episodes"].tolist(),
-        **{
-            key: v[key].T.tolist()
-            for key in ("greedy_initial", "sampled_initial", "greedy_global", "sampled_global")
-        },
+        **{key: v[key].T.tolist() for key in SNAPSHOT_ARRAYS},
         "q_abs_max": v["q_abs_max"].T.tolist(),
         "call_end": v["call_end"].tolist(),
     }
@@ -124,16 +136,18 @@ def measure(run: Run, folder: RunFolder) -> dict:
 
 def table(record: dict) -> str:
     """One line per seed: best greedy and sampled initial GRP (episode), their global GRPs,
-    the critic's max |V| against the bound."""
+    the start cells' entropy at the first and last snapshot, the critic's max |V| against
+    the bound."""
     lines = [
         f"{'seed':>4}  {'greedy best (episode)':>22}  {'global':>6}  {'sampled best (episode)':>23}  "
-        f"{'global':>6}  max |V| (bound {record['return_bound']:g})"
+        f"{'global':>6}  {'entropy first, last':>19}  max |V| (bound {record['return_bound']:g})"
     ]
     for s in record["seeds"]:
         g, p, c = s["greedy"], s["sampled"], s["critic"]
         lines.append(
             f"{s['seed']:>4}  {g['best_initial_grp']:>12.3f} ({g['best_episode']:>7})  {g['global_grp_of_best']:>6.3f}  "
             f"{p['best_initial_grp']:>13.3f} ({p['best_episode']:>7})  {p['global_grp_of_best']:>6.3f}  "
+            f"{s['start_entropy']['first']:>12.3f}, {s['start_entropy']['last']:.3f}  "
             f"{c['max_abs_value']:.1f} ({c['calls_above_bound']} calls above)"
         )
     return "\n".join(lines)

@@ -384,3 +384,34 @@ def test_layer_norm_makes_the_initial_network_blind_to_the_inputs_scale(env):
         # Dense's bias starts at 0, so at init only the normalised net ignores a scaled input
         same = np.allclose(net.apply(params, obs), net.apply(params, 3.0 * obs), rtol=1e-4, atol=1e-5)
         assert same == layer_norm
+
+
+def test_normalized_advantages_make_the_actor_update_blind_to_the_reward_scale(env):
+    """With ``normalize_advantages`` the actor's step is the same whether the rewards are
+    x1 or x10 (a critic that outputs 0, so that every advantage scales with the rewards);
+    with the raw advantages of Algorithm 4 it is not: Adam's step is blind to the loss's
+    scale, so what the reward scale changes is the entropy bonus's weight beside the
+    advantages (a weight of 1 here makes that visible)."""
+    rng = np.random.default_rng(0)
+    k = 4
+    pos = jnp.asarray(env.track.start_cells[rng.integers(0, len(env.track.start_cells), k)], jnp.int32)
+    rollout = Transition(
+        pos=pos, vel=jnp.zeros((k, 2), jnp.int32), action=jnp.asarray([0, 3, 5, 8], jnp.int32),
+        noisy=jnp.zeros(k, bool), next_pos=pos, next_vel=jnp.zeros((k, 2), jnp.int32),
+        outcome=jnp.asarray([0, 1, 2, 0], jnp.int32), region=jnp.zeros(k, jnp.int32),
+    )  # fmt: skip
+    actors = {}
+    for normalize in (False, True):
+        for scale in (1.0, 10.0):
+            params = EnvParams(noise_prob=NOISE, goal_reward=100.0 * scale, crash_reward=-20.0 * scale)
+            learner = PPO(env, params, PPOConfig(entropy=1.0, normalize_advantages=normalize), episodes=100)
+            state = learner.init(jax.random.key(0))
+            zero = jax.tree.map(jnp.zeros_like, state.critic_params)  # V = 0 everywhere
+            state = state.replace(critic_params=zero, critic_opt=learner.critic_opt.init(zero))
+            state = state.replace(rollout=rollout, logp=jnp.full(k, -np.log(9.0)), valid=jnp.ones(k, bool))
+            after = learner.update(state, jnp.zeros(0, jnp.uint32), jnp.bool_(True))
+            actors[normalize, scale] = after.actor_params
+    leaves = lambda tree: np.concatenate([np.ravel(x) for x in jax.tree.leaves(tree)])
+    same = lambda a, b: np.allclose(leaves(a), leaves(b), atol=1e-6)
+    assert same(actors[True, 1.0], actors[True, 10.0])
+    assert not same(actors[False, 1.0], actors[False, 10.0])
