@@ -72,7 +72,8 @@ def snapshot_values(run: Run, folder: RunFolder, seeds: list[int]) -> dict:
             greedy = stored_policy(template, result.params, s)
             sampled = dsmc.SampledPolicy.of(greedy)
             probs = np.asarray(sampled.probabilities(start_obs))
-            rows["start_entropy"].append(float(-(probs * np.log(np.maximum(probs, 1e-30))).sum(-1).mean()))
+            entropy = -(probs * np.log(np.maximum(probs, 1e-30))).sum(-1)
+            rows["start_entropy"].append(max(0.0, float(entropy.mean())))  # rounding: never -0.000
             for kind, policy in (("greedy", greedy), ("sampled", sampled)):
                 table = dsmc.exact(run.env, run.env_params, policy)
                 rows[f"{kind}_initial"].append(float(table.grp_at(start, jnp.zeros_like(start)).mean()))

@@ -42,6 +42,9 @@ def test_a_ppo_run_is_diagnosed_from_its_calls(tmp_path, capsys, finished_tiny_r
     sampled = np.asarray(record["sampled_initial"])
     assert ((sampled >= 0) & (sampled <= 1)).all()
     assert not np.allclose(sampled, record["greedy_initial"])  # a near-uniform actor samples another chain
+    entropy = np.asarray(record["start_entropy"])  # nats at the start cells: 0 .. ln 9
+    assert entropy.shape == (2, 2) and ((entropy >= 0) & (entropy <= np.log(9) + 1e-5)).all()
+    assert entropy.max() > 1.0  # 200 episodes leave the actor far from deterministic
     # the critic's largest |V| is the calls' own record
     q = np.asarray(record["q_abs_max"])
     assert q.shape == (2, len(record["call_end"])) and (q > 0).all()
