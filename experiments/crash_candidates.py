@@ -25,10 +25,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dsmc.esr import Run, seed_policy, stored_policy
+from dsmc.esr import Run, policy_template, stored_policy
 from experiments.sweep.errors import SweepError, command
 from experiments.sweep.folder import RunFolder
-from experiments.sweep.presets import job_from_record
+from experiments.sweep.presets import run_from_record
 from racetrack_jax import CRASHED, GOAL_REACHED
 from racetrack_jax.policy import act
 
@@ -48,7 +48,7 @@ def snapshot(run: Run, folder: RunFolder, episode: int, seed: int):
     stages = list(result.selections.get("episode", ()))
     if episode not in stages:
         raise SweepError(f"no U-stage at episode {episode} in {folder.path}: choose one of W + jU")
-    template = seed_policy(run.learner, run.all_seeds(run.init(jax.random.key(0))).learner, 0)
+    template = policy_template(run.learner)
     policy = stored_policy(template, result.params, seed)
     pseudo = result.selections["pseudo"][stages.index(episode)][seed]
     return policy, pseudo[pseudo >= 0], len(pseudo)
@@ -101,12 +101,11 @@ def main(argv=None) -> int:
     if not (args.folder / "config.json").is_file():
         raise SweepError(f"{args.folder} has no config.json: not a run folder")
     folder = RunFolder(args.folder.parent, args.folder.name)
-    job = job_from_record(folder.stored_config())
+    job, run = run_from_record(folder.stored_config(), args.folder)
     if not job.config.stage.restarts:
         raise SweepError(f"{job.agent} (the run in {args.folder}) selects no pseudo initial states")
     if not 0 <= args.seed < job.config.seeds:
         raise SweepError(f"--seed must lie in 0..{job.config.seeds - 1} (the run's seeds), got {args.seed}")
-    run = Run(job.config)
     policy, pseudo, budget = snapshot(run, folder, args.episode, args.seed)
     rng, n = np.random.default_rng(args.seed), args.episodes
     space, orig, distance = run.space, run.original_pos, run.env.track.goal_distance

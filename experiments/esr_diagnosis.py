@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments.sweep.errors import SweepError, command
-from experiments.sweep.files import atomic_write_json
+from experiments.sweep.files import atomic_write_json, check_json_target
 from experiments.sweep.folder import SweepFolder
 
 HALF, QUARTER = 0.5, 0.25  # shares of the optimum
@@ -102,8 +102,7 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--json", type=Path, help="also write the records to this file")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
-    if args.json is not None and args.json.is_dir():
-        raise SweepError(f"--json {args.json} is a folder: name a file")
+    check_json_target(args.json)
     records = [r for folder in args.folders for r in diagnose(folder)]
     print(table(records))
     if args.json is not None:

@@ -26,16 +26,15 @@ import argparse
 import sys
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 import dsmc
-from dsmc.esr import Run, seed_policy, stored_policy
+from dsmc.esr import Run, policy_template, stored_policy
 from experiments.sweep.errors import SweepError, command
-from experiments.sweep.files import atomic_write_json
+from experiments.sweep.files import atomic_write_json, check_json_target
 from experiments.sweep.folder import RunFolder
-from experiments.sweep.presets import job_from_record
+from experiments.sweep.presets import run_from_record
 
 # the record's per-snapshot arrays, each [seeds][snapshots]
 SNAPSHOT_ARRAYS = ("greedy_initial", "sampled_initial", "greedy_global", "sampled_global", "start_entropy")
@@ -55,7 +54,7 @@ def snapshot_values(run: Run, folder: RunFolder, seeds: list[int]) -> dict:
     """Exact initial and global GRP [K, S] of the greedy and sampled policies of every
     snapshot, the snapshots' episodes [K], and max |V| [calls, S] with the calls' ends."""
     plan = run.plan()
-    template = seed_policy(run.learner, run.all_seeds(run.init(jax.random.key(0))).learner, 0)
+    template = policy_template(run.learner)
     start = jnp.asarray(run.original_pos)
     free, rest = dsmc.free_states(run.env)
     values = {key: [] for key in SNAPSHOT_ARRAYS}
@@ -163,19 +162,14 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--json", type=Path, help="write the record here too")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
-    if args.json is not None and args.json.is_dir():
-        raise SweepError(f"--json {args.json} is a folder: name a file")
+    check_json_target(args.json)
     folder = RunFolder(args.folder.parent, args.folder.name)
     stored = folder.stored_config()
     if stored is None:
         raise SweepError(f"{args.folder} holds no config.json: point it at a run's folder")
-    config = job_from_record(stored).config
-    if config.learner != "ppo":
-        raise SweepError(f"{args.folder.name} is a {config.learner} run: this diagnoses PPO runs")
-    try:
-        run = Run(config)
-    except ValueError as err:  # a stored config this version cannot build (the library's check)
-        raise SweepError(f"{args.folder}: {err}") from None
+    job, run = run_from_record(stored, args.folder)
+    if job.config.learner != "ppo":
+        raise SweepError(f"{args.folder.name} is a {job.config.learner} run: this diagnoses PPO runs")
     record = {"run": args.folder.name, **measure(run, folder)}
     print(table(record))
     if args.json is not None:

@@ -32,11 +32,11 @@ import jax.numpy as jnp
 import numpy as np
 
 import dsmc
-from dsmc.esr import Run, seed_policy, stored_policy
+from dsmc.esr import Run, policy_template, stored_policy
 from experiments.sweep.errors import SweepError, command
-from experiments.sweep.files import atomic_write_json
+from experiments.sweep.files import atomic_write_json, check_json_target
 from experiments.sweep.folder import RunFolder
-from experiments.sweep.presets import job_from_record
+from experiments.sweep.presets import run_from_record
 
 
 def snapshot_values(
@@ -45,7 +45,7 @@ def snapshot_values(
     """Exact GRP [K, S, cells] and one DSMC draw [K, S, cells] of every snapshot of each of
     ``seeds`` from the original start cells."""
     plan = run.plan()
-    template = seed_policy(run.learner, run.all_seeds(run.init(jax.random.key(0))).learner, 0)
+    template = policy_template(run.learner)
     orig = jnp.asarray(run.original_pos)
     exact, drawn = [], []
     for i in [i for i, call in enumerate(plan) if call.snapshot]:
@@ -132,6 +132,7 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, help="write the record here too")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    check_json_target(args.json)
     if args.resamples < 1:
         raise SweepError(f"--resamples must be at least 1, got {args.resamples}")
     try:
@@ -142,15 +143,11 @@ def main(argv=None) -> int:
     stored = folder.stored_config()
     if stored is None:
         raise SweepError(f"{args.folder} holds no config.json: point it at a run's folder")
-    config = job_from_record(stored).config
-    if config.stage.prop != "grp":
+    job, run = run_from_record(stored, args.folder)
+    if job.config.stage.prop != "grp":
         raise SweepError(
             f"{args.folder.name} picks its best snapshot by initial return: this measures GRP runs"
         )
-    try:
-        run = Run(config)
-    except ValueError as err:  # a stored config this version cannot build (the library's check)
-        raise SweepError(f"{args.folder}: {err}") from None
     record = measure(run, folder, runs, args.resamples, args.seed)
     record = {"run": args.folder.name, "eps": args.eps, "kappa": args.kappa, **record}
     print(json.dumps(record, indent=1))

@@ -20,7 +20,7 @@ import numpy as np
 
 import dsmc
 from experiments.sweep.errors import SweepError, command
-from experiments.sweep.files import atomic_write_json
+from experiments.sweep.files import atomic_write_json, check_json_target
 from experiments.sweep.folder import SweepFolder
 from experiments.sweep.presets import job_from_record
 from racetrack_jax import Racetrack, load_track
@@ -72,8 +72,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     if not args.folder.is_dir():
         raise SweepError(f"{args.folder} is not a folder")
-    if args.json is not None and args.json.is_dir():
-        raise SweepError(f"--json {args.json} is a folder: name a file")
+    check_json_target(args.json)
     rows = start_cell_values(SweepFolder(args.folder), args.map)
     for r in rows:
         cells = " ".join(f"{g:.3f}" for g in r["grp"])

@@ -20,10 +20,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dsmc.esr import Run
+from dsmc.esr import Run, policy_template
 from experiments.sweep.errors import SweepError, command
 from experiments.sweep.folder import RunFolder
-from experiments.sweep.presets import job_from_record
+from experiments.sweep.presets import run_from_record
 from racetrack_jax import OUTCOME_NAMES, Racetrack
 from racetrack_jax.policy import act
 from racetrack_jax.render import draw_trajectories, save_figure
@@ -36,13 +36,8 @@ def load_policy(path: Path) -> tuple[Run, object, dict]:
     stored = folder.stored_config()
     if stored is None:
         raise SweepError(f"{path} has no config.json: not a run folder")
-    job = job_from_record(stored)
-    try:
-        run = Run(job.config)
-    except ValueError as err:
-        raise SweepError(f"{path}: {err}") from None
-    template = jax.eval_shape(lambda k: run.learner.policy(run.learner.init(k)), jax.random.key(0))
-    policy, snapshot = folder.read_policy(template)
+    _, run = run_from_record(stored, path)
+    policy, snapshot = folder.read_policy(policy_template(run.learner))
     return run, policy, snapshot
 
 

@@ -82,6 +82,7 @@ def test_a_finished_run_is_measured_from_its_calls_and_from_its_kept_results(
         (["{tmp}"], "holds no config.json"),
         (["{tmp}", "--resamples", "0"], "--resamples must be at least 1"),
         (["{tmp}", "--eps", "0"], "eps must be positive"),
+        (["{tmp}", "--json", "{tmp}"], "is a folder: name a file"),  # refused before any work
     ],
 )
 def test_bad_input_is_one_error_line(tmp_path, capsys, args, message):

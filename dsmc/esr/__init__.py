@@ -8,7 +8,7 @@ from dsmc.esr.config import RunConfig, learner_memory, records_memory
 from dsmc.esr.divergence import DivergenceError, diverged, watch_divergence
 from dsmc.esr.driver import Call, CallResult, Checkpoint, Run, RunState
 from dsmc.esr.stages import StageConfig
-from dsmc.esr.whole_run import seed_policy, start_grp_curves, stored_policy, train
+from dsmc.esr.whole_run import policy_template, seed_policy, start_grp_curves, stored_policy, train
 
 __all__ = [
     "Call",
@@ -24,6 +24,7 @@ __all__ = [
     "records_memory",
     "seed_policy",
     "start_grp_curves",
+    "policy_template",
     "stored_policy",
     "train",
     "watch_divergence",

@@ -60,6 +60,12 @@ def seed_policy(learner, learner_states, seed: int):
     return learner.policy(jax.tree.map(lambda x: x[seed], learner_states))
 
 
+def policy_template(learner):
+    """The structure of ``learner``'s greedy policy, shapes only (``jax.eval_shape`` of its
+    init: nothing computed), for ``stored_policy`` and ``RunFolder.read_policy`` to fill."""
+    return jax.eval_shape(lambda key: learner.policy(learner.init(key)), jax.random.key(0))
+
+
 def stored_policy(template, params, seed: int):
     """One seed's greedy policy from a call's stored parameters (``CallResult.params``, the
     leaves of the seed-vmapped network parameters), in ``template``'s structure."""

@@ -43,6 +43,13 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         raise SweepError(f"cannot write {path}: {err.strerror or err}") from None
 
 
+def check_json_target(path: Path | None) -> None:
+    """A command's ``--json`` file, checked before any work: one that names a folder is a
+    SweepError (None: no file asked for)."""
+    if path is not None and path.is_dir():
+        raise SweepError(f"--json {path} is a folder: name a file")
+
+
 def atomic_write_json(path: Path, obj) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True, default=float) + "\n").encode())
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from agents.dqn import DQNConfig
 from agents.ppo import PPOConfig
-from dsmc.esr import RunConfig, StageConfig
+from dsmc.esr import Run, RunConfig, StageConfig
 from experiments.sweep.errors import SweepError
 from experiments.sweep.folder import run_slug
 from racetrack_jax import TrackError, load_track, shipped_maps
@@ -297,6 +297,16 @@ def _stored_map(name: str) -> str:
 def _tupled(section: dict) -> dict:
     """A section's lists (TOML's and JSON's) as the tuples the configs hold (layer sizes)."""
     return {k: tuple(v) if isinstance(v, list) else v for k, v in section.items()}
+
+
+def run_from_record(record: dict, where) -> tuple[Job, Run]:
+    """The job a run folder's ``config.json`` describes (``job_from_record``) and its Run; a
+    configuration this version's library refuses is a SweepError naming ``where``."""
+    job = job_from_record(record)
+    try:
+        return job, Run(job.config)
+    except ValueError as err:
+        raise SweepError(f"{where}: {err}") from None
 
 
 def job_from_record(record: dict) -> Job:
