@@ -255,28 +255,30 @@ def policy_values(succ, outcome, actions, params: EnvParams):
     return grp, ret, jnp.maximum(ret_sq - ret**2, 0.0)
 
 
-def mixed_policy_values(succ, outcome, probs, params: EnvParams):
-    """``policy_values`` of a stochastic stationary policy: ``probs`` float32[S, 9], the
-    probability of each action per state (``SampledPolicy``). A move takes action a with
-    probability (1 - noise_prob) * probs[s, a] and the no-op with noise_prob, so each of
-    GRP, E[G] and E[G^2] is that mixture of the moves' values (all three are linear in the
-    move probabilities)."""
+def action_values(succ, outcome, values, last, params: EnvParams):
+    """(GRP, E[G], E[G^2]) float32[S, 9] of taking each action in each state, the noise
+    mixed in (the action's move with probability 1 - noise_prob, the no-op's otherwise),
+    given the successors' ``values`` and whether this is the last step (``last``)."""
     n_states = succ.shape[0]
     rows = jnp.arange(n_states)[:, None]
     acts = jnp.broadcast_to(jnp.arange(N_ACTIONS), (n_states, N_ACTIONS))
-    noop = jnp.full((n_states, 1), NOOP_ACTION)
-    weight = (1.0 - params.noise_prob) * probs  # [S, 9]: the chosen action's moves
-    acts_out, acts_succ = outcome[rows, acts], succ[rows, acts]
-    noop_out, noop_succ = outcome[rows, noop], succ[rows, noop]
+    noop = jnp.full((n_states, N_ACTIONS), NOOP_ACTION)
+    chosen = _move_values(outcome[rows, acts], succ[rows, acts], rows, *values, last, params)
+    noise = _move_values(outcome[rows, noop], succ[rows, noop], rows, *values, last, params)
+    p = params.noise_prob
+    return tuple((1 - p) * c + p * n for c, n in zip(chosen, noise, strict=True))
+
+
+def mixed_policy_values(succ, outcome, probs, params: EnvParams):
+    """``policy_values`` of a stochastic stationary policy: ``probs`` float32[S, 9], the
+    probability of each action per state (``SampledPolicy``). GRP, E[G] and E[G^2] are
+    linear in the move probabilities, so each is the policy's mixture of its
+    ``action_values``."""
 
     def backward(k, values):
-        moves = _move_values(acts_out, acts_succ, rows, *values, k == 0, params)
-        noise = _move_values(noop_out, noop_succ, rows, *values, k == 0, params)
-        return tuple(
-            (weight * m).sum(-1) + params.noise_prob * n[:, 0] for m, n in zip(moves, noise, strict=True)
-        )
+        return tuple((probs * v).sum(-1) for v in action_values(succ, outcome, values, k == 0, params))
 
-    zeros = jnp.zeros(n_states)
+    zeros = jnp.zeros(succ.shape[0])
     grp, ret, ret_sq = jax.lax.fori_loop(0, params.max_steps, backward, (zeros, zeros, zeros))
     return grp, ret, jnp.maximum(ret_sq - ret**2, 0.0)
 
@@ -292,6 +294,7 @@ def policy_actions(policy, obs: jax.Array) -> jax.Array:
 _actions_jit = jax.jit(policy_actions)
 _values_jit = jax.jit(policy_values)
 _mixed_values_jit = jax.jit(mixed_policy_values)
+_probabilities_jit = jax.jit(lambda policy, obs: policy.probabilities(obs))  # once: a new lambda recompiles
 
 
 def exact(env: Racetrack, params: EnvParams, policy) -> ExactValues:
@@ -300,7 +303,7 @@ def exact(env: Racetrack, params: EnvParams, policy) -> ExactValues:
     ``policy`` is deterministic (actions) or a ``SampledPolicy`` (action probabilities)."""
     space = state_space(env, params.collision)
     if is_stochastic(policy):
-        probs = jax.jit(lambda p, obs: p.probabilities(obs))(policy, space.observations())
+        probs = _probabilities_jit(policy, space.observations())
         succ, outcome = jnp.asarray(space.succ), jnp.asarray(space.outcome)
         grp, ret, var = _mixed_values_jit(succ, outcome, probs, params)
         return ExactValues(grp=grp, ret=ret, var=var, index=space.index)
@@ -333,22 +336,12 @@ class OptimalValues(ExactValues):
 
 @partial(jax.jit, static_argnames="horizon")
 def _optimal_jit(succ, outcome, params, horizon: int):
-    n_states = succ.shape[0]
-    noop = jnp.full((n_states, N_ACTIONS), NOOP_ACTION)
-    acts = jnp.broadcast_to(jnp.arange(N_ACTIONS), (n_states, N_ACTIONS))
-    rows = jnp.arange(n_states)[:, None]
-    zeros = jnp.zeros(n_states)
+    zeros = jnp.zeros(succ.shape[0])
 
-    def q_values(values, k):  # k steps left before this decision, as in policy_values
-        g, r, r2 = _move_values(outcome[rows, acts], succ[rows, acts], rows, *values, k == 0, params)
-        g0, r0, r20 = _move_values(outcome[rows, noop], succ[rows, noop], rows, *values, k == 0, params)
-        p = params.noise_prob
-        return (1 - p) * g + p * g0, (1 - p) * r + p * r0, (1 - p) * r2 + p * r20
-
-    def backward(carry, k):
+    def backward(carry, k):  # k steps left before this decision, as in policy_values
         best_grp, best_ret = carry
-        q_grp = q_values((best_grp, zeros, zeros), k)[0]
-        q_ret = q_values((zeros, best_ret, zeros), k)[1]
+        q_grp = action_values(succ, outcome, (best_grp, zeros, zeros), k == 0, params)[0]
+        q_ret = action_values(succ, outcome, (zeros, best_ret, zeros), k == 0, params)[1]
         top = q_grp >= q_grp.max(-1, keepdims=True) - 1e-6
         grp_action = jnp.argmax(jnp.where(top, q_ret, -jnp.inf), -1).astype(jnp.int32)
         return (q_grp.max(-1), q_ret.max(-1)), (grp_action, q_grp, q_ret)
