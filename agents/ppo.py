@@ -29,9 +29,11 @@ class PPOConfig:
 
     ``normalize_advantages`` (the project's option, off by default as Algorithm 4 has none):
     each update's advantages standardised over its valid steps, as Stable-Baselines3 and
-    CleanRL do per minibatch. The returns here reach 100, so raw advantages dwarf the
-    entropy bonus (weight 1e-3): at the thesis's settings the actor's entropy at the start
-    cells is 0.000 nats within 2,000 episodes on river-deadend (``experiments.ppo_diagnosis``)."""
+    CleanRL do per minibatch. Adam's step is blind to the loss's scale, so what it changes
+    is the entropy bonus's weight beside the advantages (returns here reach 100) and their
+    mean. Measured on river-deadend (``experiments.ppo_diagnosis``, docs/reproduction.md):
+    it did not help; the actor's entropy at the start cells is near 0 within 2,000 episodes
+    with it (entropy weight 1e-3 or 1e-2) as without."""
 
     actor_lr: float = 5e-4
     critic_lr: float = 1e-3
