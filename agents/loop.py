@@ -48,6 +48,10 @@ RECORD_DTYPES = {
     "region": jnp.int32,
 }
 RECORDS = tuple(RECORD_DTYPES)
+# A chunk of at most this many steps is unrolled (about 10% faster per gradient step at
+# the thesis's K = 4, docs/measurements.md); a longer one is a rolled scan, since the
+# unrolled program, and its compile time, grow with K.
+UNROLL_MAX_STEPS = 16
 
 
 class Learner(Protocol):
@@ -366,8 +370,8 @@ def advance(spec: Spec, on_boundary: Callable | None, s: LoopState, target: jax.
         step = jax.named_scope("env_step")(
             lambda s, u: jax.vmap(functools.partial(seed_step, spec))(s, target, u)
         )
-        # unrolled: faster per gradient step on CPU (docs/measurements.md); outputs [K, S, ...]
-        s, out = jax.lax.scan(step, s, u.swapaxes(0, 1), unroll=True)
+        # outputs [K, S, ...]
+        s, out = jax.lax.scan(step, s, u.swapaxes(0, 1), unroll=K <= UNROLL_MAX_STEPS)
         out = jax.tree.map(lambda x: x.swapaxes(0, 1), out)
         s = jax.vmap(functools.partial(chunk_end, spec))(s, out, update_words)
         if on_boundary is not None:

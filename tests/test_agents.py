@@ -111,6 +111,24 @@ def test_same_seed_gives_identical_records(env):
     assert not np.array_equal(r1["length"][0], r1["length"][1])
 
 
+def test_a_rolled_chunk_computes_what_the_unrolled_one_does(env, monkeypatch):
+    """A chunk longer than loop.UNROLL_MAX_STEPS is a rolled scan (the unrolled program's
+    compile time grows with K): the same records and parameters as unrolled."""
+    from agents import loop
+
+    config = _config(40, random_start=False, dqn=DQNConfig(batch_size=32, capacity=4096, update_every=24))
+    assert config.dqn.update_every > loop.UNROLL_MAX_STEPS
+    rolled = train(config, jax.random.key(3))
+    monkeypatch.setattr(loop, "UNROLL_MAX_STEPS", config.dqn.update_every)
+    unrolled = train(config, jax.random.key(3))
+    for k in ("discounted_return", "length", "outcome", "region"):
+        np.testing.assert_array_equal(rolled[1][k], unrolled[1][k])
+    jax.tree.map(
+        lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6),
+        rolled[0].learner.params, unrolled[0].learner.params,
+    )  # fmt: skip
+
+
 @pytest.mark.slow
 def test_episodes_start_where_the_caller_says_and_priorities_steer_sampling(env):
     params = EnvParams(noise_prob=0.0)

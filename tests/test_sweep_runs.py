@@ -22,7 +22,8 @@ from agents.dqn import DQNConfig
 from dsmc.esr import Run, divergence
 from experiments.report import main as report_main
 from experiments.sweep.errors import SweepError
-from experiments.sweep.folder import FolderLock, RunFolder, SweepFolder
+from experiments.sweep.folder import RunFolder, SweepFolder
+from experiments.sweep.lock import FolderLock
 from experiments.sweep.presets import build_jobs, load_preset
 from experiments.sweep.runner import run_job
 from racetrack_jax import FunctionPolicy, Racetrack, load_track

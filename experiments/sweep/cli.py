@@ -17,7 +17,8 @@ from experiments.sweep.calibration import Calibration
 from experiments.sweep.errors import SweepError
 from experiments.sweep.executors import LocalExecutor, RayExecutor, default_jobs
 from experiments.sweep.files import config_changes
-from experiments.sweep.folder import FolderLock, SweepFolder
+from experiments.sweep.folder import SweepFolder
+from experiments.sweep.lock import FolderLock
 from experiments.sweep.presets import Job, build_jobs, job_record, load_preset, preset_names
 from experiments.sweep.runner import run_job
 

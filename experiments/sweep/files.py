@@ -122,7 +122,7 @@ def _leaves_from_host(arrays: dict, prefix: str, like):
     ref_leaves, structure = jax.tree.flatten(replay.pack(like))
     names = sorted(k for k in arrays if k.startswith(prefix + "/"))
     if len(names) != len(ref_leaves):
-        raise ValueError("the checkpoint does not match this run's state")
+        raise ValueError("does not match this run's state")
     back = [
         jax.random.wrap_key_data(arrays[n], impl=jax.random.key_impl(ref)) if _is_key(ref) else arrays[n]
         for n, ref in zip(names, ref_leaves, strict=True)
@@ -130,12 +130,18 @@ def _leaves_from_host(arrays: dict, prefix: str, like):
     restored = replay.unpack(jax.tree.unflatten(structure, back), like)
     for got, ref in zip(jax.tree.leaves(restored), jax.tree.leaves(like), strict=True):
         if np.shape(got) != np.shape(ref):
-            raise ValueError("the checkpoint does not match this run's state")
+            raise ValueError("does not match this run's state")
     return jax.tree.map(lambda x, ref: x if _is_key(ref) else jax.numpy.asarray(x, ref.dtype), restored, like)
 
 
+CHECKPOINT_MAGIC = b"dsmc-esr checkpoint\n"
+CHECKPOINT_VERSION = 2  # 1: a pickle (checkpoint.pkl)
+
+
 def encode_checkpoint(ckpt: Checkpoint, marked: dict[int, int]) -> bytes:
-    """A run's checkpoint and marked seeds as the bytes of one ``.npz`` of plain arrays."""
+    """A run's checkpoint and marked seeds as one ``.npz`` of plain arrays behind a header:
+    the format's name and version, and the payload's SHA-256, so that a file changed on
+    disk is refused, not resumed."""
     arrays = _leaves_to_host(ckpt.seeds, "seeds")
     arrays |= {"seed_ids": ckpt.seed_ids, "position": ckpt.position, "work": ckpt.work}
     arrays |= {"marked": np.array(sorted(marked.items()), np.int64).reshape(-1, 2)}
@@ -148,13 +154,25 @@ def encode_checkpoint(ckpt: Checkpoint, marked: dict[int, int]) -> bytes:
         arrays |= {f"{head}/params/{i:05d}": np.asarray(v) for i, v in enumerate(result.params)}
     buffer = io.BytesIO()
     np.savez(buffer, **arrays)
-    return buffer.getvalue()
+    payload = buffer.getvalue()
+    header = f"{CHECKPOINT_VERSION} {hashlib.sha256(payload).hexdigest()}\n".encode()
+    return CHECKPOINT_MAGIC + header + payload
 
 
-def decode_checkpoint(payload: bytes, like_seeds) -> tuple[Checkpoint, dict[int, int]]:
+def decode_checkpoint(data: bytes, like_seeds) -> tuple[Checkpoint, dict[int, int]]:
     """``encode_checkpoint``'s inverse, the seeds' loop state in the structure and shapes of
-    ``like_seeds`` (a fresh run's, every seed). Raises ValueError (and zipfile's, numpy's
-    errors for bytes that are no archive) when it does not fit."""
+    ``like_seeds`` (a fresh run's, every seed). Raises ValueError, its message a predicate
+    of the file ("is corrupt ..."), for another format or version, a changed payload or a
+    state that does not fit (and zipfile's, numpy's errors for a payload that is no
+    archive)."""
+    if not data.startswith(CHECKPOINT_MAGIC):
+        raise ValueError("is no checkpoint of this version's format")
+    head, _, payload = data[len(CHECKPOINT_MAGIC) :].partition(b"\n")
+    version, _, digest = head.decode(errors="replace").partition(" ")
+    if version != str(CHECKPOINT_VERSION):
+        raise ValueError(f"is a version {version} checkpoint, this code reads {CHECKPOINT_VERSION}")
+    if hashlib.sha256(payload).hexdigest() != digest:
+        raise ValueError("is corrupt (its checksum does not match)")
     with np.load(io.BytesIO(payload), allow_pickle=False) as data:
         arrays = {k: data[k] for k in data.files}
     pending = []

@@ -5,7 +5,7 @@
     OUT/results.csv                  one row per finished run (pandas.read_csv reads it)
     OUT/results_seeds.csv            long format, one row per run, seed, episode and metric
                                      (each snapshot's initial GRP, each call's loss and max |Q|)
-    OUT/.sweep.lock                  held by the sweep running on OUT
+    OUT/.sweep.lock                  held by the sweep running on OUT (``experiments.sweep.lock``)
     OUT/RUN/config.json              the run's full configuration (``RunFolder``)
     OUT/RUN/log.txt                  progress lines
     OUT/RUN/call-0007.npz            records of planned call 7 and the policy snapshot after it
@@ -22,9 +22,7 @@ Every file a run writes carries the digest of its config.json's settings
 
 from __future__ import annotations
 
-import fcntl
 import hashlib
-import os
 import re
 import shutil
 import zipfile
@@ -51,8 +49,6 @@ from experiments.sweep.files import (
 from experiments.sweep.progress import LoggedTime, logged_time
 
 DIGEST = "config_digest"  # the key of every run file's configuration digest (files.config_digest)
-CHECKPOINT_MAGIC = b"dsmc-esr checkpoint\n"
-CHECKPOINT_VERSION = 2  # 1: a pickle (checkpoint.pkl)
 CHECKPOINT, OLD_CHECKPOINT = "checkpoint.bin", "checkpoint.pkl"  # .bin: a header, then an .npz
 MAX_PART = 96  # characters of a folder name's agent or map part (file names stop at 255 bytes)
 
@@ -207,12 +203,8 @@ class RunFolder:
 
     # --- checkpoints ---------------------------------------------------------------------
     def save_checkpoint(self, ckpt: Checkpoint, marked: dict[int, int]) -> None:
-        """The checkpoint (plain arrays: ``files.encode_checkpoint``) behind a header: the
-        format's name and version, and the SHA-256 of the payload, so that a file changed on
-        disk is refused, not resumed."""
-        payload = encode_checkpoint(ckpt, marked)
-        header = CHECKPOINT_MAGIC + f"{CHECKPOINT_VERSION} {hashlib.sha256(payload).hexdigest()}\n".encode()
-        atomic_write_bytes(self.file(CHECKPOINT), header + payload)
+        """The checkpoint, plain arrays behind a checksummed header (``files.encode_checkpoint``)."""
+        atomic_write_bytes(self.file(CHECKPOINT), encode_checkpoint(ckpt, marked))
 
     def load_checkpoint(self, like_seeds) -> tuple[Checkpoint, dict[int, int]] | None:
         """The saved checkpoint, its seeds' loop state in the structure and shapes of
@@ -227,21 +219,10 @@ class RunFolder:
         path = self.file(CHECKPOINT)
         if not path.exists():
             return None
-        data = path.read_bytes()
-        if not data.startswith(CHECKPOINT_MAGIC):
-            raise SweepError(f"{path} is no checkpoint of this version's format; {self.restart_hint}")
-        head, _, payload = data[len(CHECKPOINT_MAGIC) :].partition(b"\n")
-        version, _, digest = head.decode(errors="replace").partition(" ")
-        if version != str(CHECKPOINT_VERSION):
-            raise SweepError(
-                f"{path} is a version {version} checkpoint, this code reads {CHECKPOINT_VERSION}; {self.restart_hint}"
-            )
-        if hashlib.sha256(payload).hexdigest() != digest:
-            raise SweepError(f"{path} is corrupt (its checksum does not match); {self.restart_hint}")
         try:
-            return decode_checkpoint(payload, like_seeds)
+            return decode_checkpoint(path.read_bytes(), like_seeds)
         except ValueError as err:
-            raise SweepError(f"{path}: {err}; {self.restart_hint}") from None
+            raise SweepError(f"{path} {err}; {self.restart_hint}") from None
         except (OSError, KeyError, EOFError, zipfile.BadZipFile) as err:
             raise SweepError(f"{path} is corrupt ({err}); {self.restart_hint}") from None
 
@@ -402,32 +383,3 @@ class SweepFolder:
                         records.append([*key, metric, f"{float(value):.7g}"])
         columns = ["run", "agent", "map", "noise", "seed", "episode", "metric", "value"]
         write_records(self.path / "results_seeds.csv", columns, records)
-
-
-class FolderLock:
-    """An exclusive lock on a results folder: a second sweep on it fails at once instead of
-    racing on sweep.json and repeating work."""
-
-    def __init__(self, out: Path):
-        self.path = out / ".sweep.lock"
-
-    def __enter__(self):
-        self.file = open(self.path, "a+")
-        try:
-            fcntl.flock(self.file, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            self.file.seek(0)
-            holder = self.file.read().strip() or "another process"
-            self.file.close()
-            raise SweepError(
-                f"another sweep ({holder}) is running on {self.path.parent}; wait for it or use another --out"
-            ) from None
-        self.file.seek(0)
-        self.file.truncate()
-        self.file.write(f"pid {os.getpid()}")
-        self.file.flush()
-        return self
-
-    def __exit__(self, *exc):
-        fcntl.flock(self.file, fcntl.LOCK_UN)
-        self.file.close()
