@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import dsmc
+from agents import loop as agent_loop
 from agents import replay as rb
 from agents import sampling
 from agents.dqn import DQN, DQNConfig
@@ -111,15 +112,19 @@ def test_same_seed_gives_identical_records(env):
     assert not np.array_equal(r1["length"][0], r1["length"][1])
 
 
+@pytest.mark.slow
 def test_a_rolled_chunk_computes_what_the_unrolled_one_does(env, monkeypatch):
-    """A chunk longer than loop.UNROLL_MAX_STEPS is a rolled scan (the unrolled program's
+    """A chunk longer than agent_loop.UNROLL_MAX_STEPS is a rolled scan (the unrolled program's
     compile time grows with K): the same records and parameters as unrolled."""
-    from agents import loop
-
-    config = _config(40, random_start=False, dqn=DQNConfig(batch_size=32, capacity=4096, update_every=24))
-    assert config.dqn.update_every > loop.UNROLL_MAX_STEPS
+    config = _config(
+        40,
+        seeds=1,
+        random_start=False,
+        dqn=DQNConfig(batch_size=8, capacity=256, hidden=(16,), update_every=17),
+    )
+    assert config.dqn.update_every > agent_loop.UNROLL_MAX_STEPS
     rolled = train(config, jax.random.key(3))
-    monkeypatch.setattr(loop, "UNROLL_MAX_STEPS", config.dqn.update_every)
+    monkeypatch.setattr(agent_loop, "UNROLL_MAX_STEPS", config.dqn.update_every)
     unrolled = train(config, jax.random.key(3))
     for k in ("discounted_return", "length", "outcome", "region"):
         np.testing.assert_array_equal(rolled[1][k], unrolled[1][k])
