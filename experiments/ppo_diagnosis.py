@@ -96,9 +96,8 @@ def measure(run: Run, folder: RunFolder) -> dict:
             f"{folder.path} holds {folder.n_calls} of the run's {len(run.plan())} call files: "
             "point it at a finished run's folder from the sweep (a kept results folder has none)"
         )
-    diverged = set((folder.summary() or {}).get("diverged_seeds", ()))
     ids = [run.config.first_seed + s for s in range(run.config.seeds)]
-    seeds = [s for s, seed_id in enumerate(ids) if seed_id not in diverged]
+    seeds = folder.healthy_seeds(run.config.first_seed, run.config.seeds)
     v = snapshot_values(run, folder, seeds)
     bound = return_bound(run.env_params)
     per_seed = []

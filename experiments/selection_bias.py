@@ -101,8 +101,7 @@ def from_curves(folder: RunFolder) -> np.ndarray:
 def measure(run: Run, folder: RunFolder, runs: int, resamples: int, seed: int) -> dict:
     """The measurement's record (the module's docstring), over the seeds that did not diverge."""
     rng, n_cells = np.random.default_rng(seed), run.n_orig
-    diverged = set((folder.summary() or {}).get("diverged_seeds", ()))  # seed ids: first_seed ..
-    seeds = [s for s in range(run.config.seeds) if run.config.first_seed + s not in diverged]
+    seeds = folder.healthy_seeds(run.config.first_seed, run.config.seeds)
     if folder.n_calls == len(run.plan()):
         exact, drawn = snapshot_values(run, folder, seeds, runs, jax.random.key(seed))
         best, picked = protocol(drawn, exact.mean(-1))

@@ -260,6 +260,12 @@ class RunFolder:
         )
         self.file(CHECKPOINT).unlink(missing_ok=True)  # the summary and the calls hold everything kept
 
+    def healthy_seeds(self, first_seed: int, seeds: int) -> list[int]:
+        """The places in the batch (0 .. seeds - 1) of the seeds that did not diverge (the
+        summary names diverged seeds by id, first_seed ..); every seed while unfinished."""
+        diverged = set((self.summary() or {}).get("diverged_seeds", ()))
+        return [s for s in range(seeds) if first_seed + s not in diverged]
+
     def summary(self) -> dict | None:
         """The finished run's summary, checked: a ``row`` and ``best_by_seed`` mapping; None
         while the run is unfinished."""
