@@ -222,13 +222,13 @@ def test_train_runs_a_whole_config_as_a_pure_function_of_its_key():
 
 @pytest.mark.slow
 def test_a_seed_done_with_the_run_leaves_the_batch_and_the_others_go_on_alike(monkeypatch):
-    """With LEAVE_AFTER 0 a done seed leaves at once: the batch shrinks, the work counted
+    """With LEAVE_AFTER_STEPS 0 a done seed leaves at once: the batch shrinks, the work counted
     is then every step taken, and each seed's run is the one it has in the full batch."""
     from dsmc.esr import driver
 
     run = _run(episodes=200, seeds=3, method="none")  # the independence test's: its programs
     full_state, full = _execute(run)
-    monkeypatch.setattr(driver, "LEAVE_AFTER", 0)
+    monkeypatch.setattr(driver, "LEAVE_AFTER_STEPS", 0)
     rows_seen = []
     state = run.init(jax.random.key(0))
     left = []

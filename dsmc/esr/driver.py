@@ -22,9 +22,10 @@ from dsmc.esr.config import RunConfig
 from dsmc.esr.hooks import ESRHooks
 from racetrack_jax import Racetrack, load_track
 
-# Seeds done with the run leave the batch once a seed still training has this many episodes
-# to go: about ten calls at the thesis's settings, against one compilation of the loop.
-LEAVE_AFTER = 10_000
+# Seeds done with the run leave the batch once they would otherwise sit in it for this many
+# seed-steps (their number x the steps the slowest seed still training has to go): at DQN's
+# cost per seed-step about one compilation of the loop, which leaving pays (docs/measurements.md).
+LEAVE_AFTER_STEPS = 100_000
 
 
 @dataclasses.dataclass(frozen=True)
@@ -240,8 +241,8 @@ class Run:
         in the consumer). Seeds never wait: each jitted call steps until some seed reaches
         the end of its current planned call; that seed's results are kept and it goes on;
         a seed done with the run stays in the batch without moving (one program for the
-        whole run, where a smaller batch would compile another) until the seeds still
-        training have ``LEAVE_AFTER`` episodes or more to go: then it leaves the batch
+        whole run, where a smaller batch would compile another) until it would sit there
+        for ``LEAVE_AFTER_STEPS`` seed-steps or more: then it leaves the batch
         (``_leave_batch``), which pays for one compilation."""
         plan = self.plan()
         while state.emitted < len(plan):
@@ -255,18 +256,23 @@ class Run:
             self._step(state, plan)
 
     def _leave_batch(self, state: RunState, plan: list[Call]) -> None:
-        """Drop the rows of seeds done with the run from the batch when a seed still training
-        has at least ``LEAVE_AFTER`` episodes to go. A seed's episodes can run several times
-        as long as another's (a policy that waits at the step cap against one that crashes
-        at once: PPO on river-deadend, DQN at noise 0), so the done ones would otherwise be
-        computed, not stepping, for much of the run. The decision depends on the run's state
-        only, so a resumed run (whose checkpoint holds every seed) leaves the same way."""
+        """Drop the rows of seeds done with the run from the batch when they would otherwise
+        sit there for ``LEAVE_AFTER_STEPS`` seed-steps or more: their number times the steps
+        the slowest seed still training has to go (its episodes to go at its mean episode
+        length so far). A seed's episodes can run several times as long as another's (a
+        policy that waits at the step cap against one that crashes at once: PPO on
+        river-deadend, DQN at noise 0), so the seeds drift apart in episodes. The decision
+        depends on the run's state only, so a resumed run (whose checkpoint holds every
+        seed) leaves the same way."""
         done = [i for i, seed in enumerate(state.rows) if state.position[seed] == len(plan)]
         if not done or len(done) == len(state.rows):
             return
-        episodes = np.asarray(state.loop.episodes)
+        episodes, steps = np.asarray(state.loop.episodes), np.asarray(state.loop.steps)
         keep = [i for i in range(len(state.rows)) if i not in done]
-        if max(plan[-1].end - int(episodes[i]) for i in keep) < LEAVE_AFTER:
+        to_go = max(
+            (plan[-1].end - int(episodes[i])) * int(steps[i]) / max(int(episodes[i]), 1) for i in keep
+        )
+        if len(done) * to_go < LEAVE_AFTER_STEPS:
             return
         state.loop = _take(state.loop, keep)
         if self.config.shard_seeds:
