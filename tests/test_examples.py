@@ -25,3 +25,20 @@ def test_watch_best_policy_finds_the_committed_runs_initial_grp(tmp_path, capsys
     assert (
         re.search(r"\d+ of 10 episodes from the start line reached the goal", out) and png.stat().st_size > 0
     )
+
+
+def test_river_halves_split_the_best_snapshots_global_grp(tmp_path, capsys):
+    """The halves partition the free cells: their GRPs, weighted by cells, give the summary's
+    global GRP, and their considered shares sum to 1."""
+    run = ROOT / "results/reproduction/DQN__river-deadend__0.5"
+    out = tmp_path / "halves.json"
+    runpy.run_path(str(ROOT / "examples" / "river_halves.py"), run_name="not main")["main"](
+        [str(run), "--json", str(out)]
+    )
+    record = json.loads(out.read_text())[run.name]
+    assert "DQN__river-deadend__0.5: left" in capsys.readouterr().out
+    cells = sum(side["free_cells"] for side in record.values())
+    weighted = sum(side["free_cells"] * side["mean_global_grp"] for side in record.values()) / cells
+    summary = json.loads((run / "summary.json").read_text())
+    assert abs(weighted - summary["row"]["global_grp"]) < 1e-6
+    assert abs(sum(side["considered_share"] for side in record.values()) - 1) < 1e-9
