@@ -27,18 +27,20 @@ def test_watch_best_policy_finds_the_committed_runs_initial_grp(tmp_path, capsys
     )
 
 
-def test_river_halves_split_the_best_snapshots_global_grp(tmp_path, capsys):
-    """The halves partition the free cells: their GRPs, weighted by cells, give the summary's
-    global GRP, and their considered shares sum to 1."""
+def test_river_coverage_partitions_the_best_snapshots_free_cells(tmp_path, capsys):
+    """Each partition covers the free cells once: its parts' GRPs, weighted by cells, give
+    the summary's global GRP, and their considered shares sum to 1."""
     run = ROOT / "results/reproduction/DQN__river-deadend__0.5"
-    out = tmp_path / "halves.json"
-    runpy.run_path(str(ROOT / "examples" / "river_halves.py"), run_name="not main")["main"](
+    out = tmp_path / "coverage.json"
+    runpy.run_path(str(ROOT / "examples" / "river_coverage.py"), run_name="not main")["main"](
         [str(run), "--json", str(out)]
     )
     record = json.loads(out.read_text())[run.name]
-    assert "DQN__river-deadend__0.5: left" in capsys.readouterr().out
-    cells = sum(side["free_cells"] for side in record.values())
-    weighted = sum(side["free_cells"] * side["mean_global_grp"] for side in record.values()) / cells
+    assert "DQN__river-deadend__0.5 halves: left" in capsys.readouterr().out
     summary = json.loads((run / "summary.json").read_text())
-    assert abs(weighted - summary["row"]["global_grp"]) < 1e-6
-    assert abs(sum(side["considered_share"] for side in record.values()) - 1) < 1e-9
+    for partition in ("halves", "safety"):
+        parts = record[partition].values()
+        cells = sum(part["free_cells"] for part in parts)
+        weighted = sum(part["free_cells"] * part["mean_global_grp"] for part in parts) / cells
+        assert abs(weighted - summary["row"]["global_grp"]) < 1e-6, partition
+        assert abs(sum(part["considered_share"] for part in parts) - 1) < 1e-9, partition
