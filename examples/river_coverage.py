@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.sweep.errors import SweepError
+from experiments.sweep.files import check_json_target
 from racetrack_jax import load_track
 
 CENTRE = 31  # river-deadend's middle column (63 wide; the start line spans 29-33)
@@ -54,6 +56,13 @@ def main(argv=None) -> None:
     parser.add_argument("runs", type=Path, nargs="+", help="finished river-deadend run folders")
     parser.add_argument("--json", type=Path, help="write the records here too")
     args = parser.parse_args(argv)
+    try:
+        check_json_target(args.json)
+    except SweepError as err:
+        parser.error(str(err))
+    for run in args.runs:
+        if not (run / "best.npz").is_file():
+            parser.error(f"{run} holds no best.npz: name a finished run's folder")
     records = {run.name: coverage(run) for run in args.runs}
     for name, record in records.items():
         for partition, parts in record.items():

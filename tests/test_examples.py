@@ -6,6 +6,8 @@ import runpy
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -44,3 +46,7 @@ def test_river_coverage_partitions_the_best_snapshots_free_cells(tmp_path, capsy
         weighted = sum(part["free_cells"] * part["mean_global_grp"] for part in parts) / cells
         assert abs(weighted - summary["row"]["global_grp"]) < 1e-6, partition
         assert abs(sum(part["considered_share"] for part in parts) - 1) < 1e-9, partition
+    for bad in ([str(tmp_path / "absent")], [str(run), "--json", str(tmp_path)]):
+        with pytest.raises(SystemExit) as exit_:
+            runpy.run_path(str(ROOT / "examples" / "river_coverage.py"), run_name="not main")["main"](bad)
+        assert exit_.value.code == 2

@@ -173,8 +173,8 @@ def decode_checkpoint(data: bytes, like_seeds) -> tuple[Checkpoint, dict[int, in
         raise ValueError(f"is a version {version} checkpoint, this code reads {CHECKPOINT_VERSION}")
     if hashlib.sha256(payload).hexdigest() != digest:
         raise ValueError("is corrupt (its checksum does not match)")
-    with np.load(io.BytesIO(payload), allow_pickle=False) as data:
-        arrays = {k: data[k] for k in data.files}
+    with np.load(io.BytesIO(payload), allow_pickle=False) as archive:
+        arrays = {k: archive[k] for k in archive.files}
     pending = []
     for head in sorted({"/".join(k.split("/")[:2]) for k in arrays if k.startswith("pending/")}):
         part = lambda kind, head=head: {
