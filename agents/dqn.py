@@ -53,7 +53,14 @@ class DQNConfig:
     Q_target(s', argmax_a' Q(s', a')), against the max target's overestimation (max |Q| of
     135-607 where no return exceeds 100, at noise 0.5). ``layer_norm``: LayerNorm after
     each hidden Dense layer (before its ReLU), which keeps the features' scale fixed as the
-    network learns (Ba et al. 2016)."""
+    network learns (Ba et al. 2016). ``n_step``: the n-step target (Sutton 1988; Rainbow's
+    n = 3, Hessel et al. 2018), y = sum_{j<m} gamma^j r_j + gamma^m max_a' Q_target(s_m, a')
+    over the m <= n stored steps that follow the sampled one within its episode (no
+    bootstrap when step m - 1 is terminal): the goal's reward reaches the start line in
+    1/n of the updates, where hansen-bigger's runs find the goal late and are still rising
+    at 100,000 episodes (docs/esr-plus.md). The steps are the behaviour policy's, used
+    without off-policy correction, as Rainbow does; DQNPR's stored priority stays the
+    one-step TD error (the later steps are not known when a transition is stored)."""
 
     lr: float = 8e-4
     batch_size: int = 512
@@ -74,6 +81,7 @@ class DQNConfig:
     scale_inputs: bool = False  # the thesis's raw features (docs/measurements.md: scaling)
     double: bool = False
     layer_norm: bool = False
+    n_step: int = 1
 
     def __post_init__(self):
         check_fields(self, DQN_FIELDS)
@@ -105,6 +113,7 @@ DQN_FIELDS = {
     "scale_inputs": Flag(),
     "double": Flag(),
     "layer_norm": Flag(),
+    "n_step": Number(1, 100, whole=True),
 }
 
 
@@ -133,7 +142,8 @@ def td_loss(
 ):
     """The weighted squared TD error of Algorithm 2 line 11 / Algorithm 3 line 13 and the
     TD errors: y = r + gamma max_a' Q_target(s', a') (y = r when terminal); with ``double``,
-    y = r + gamma Q_target(s', argmax_a' Q_params(s', a'))."""
+    y = r + gamma Q_target(s', argmax_a' Q_params(s', a')). ``gamma`` may be one discount
+    per row (n-step targets: gamma^m)."""
     next_q = apply_fn(target_params, next_obs)
     if double:
         choice = jnp.argmax(apply_fn(params, next_obs), -1)
@@ -220,6 +230,31 @@ class DQN:
         terminal = is_terminal(item.outcome, self.config.cap_terminal)
         return obs, item.action.astype(jnp.int32), reward, next_obs, terminal
 
+    def _n_step_batch(self, run: Transition, written: jax.Array):
+        """The arrays of ``td_loss`` for n-step targets from the runs of stored steps that
+        begin at the sampled ones ([batch, n] leaves, ``rb.gather_run``), and the discount
+        gamma^m of each row's bootstrap. A run ends after m steps at the first terminal
+        step, the newest transition, or a step whose successor does not start where it
+        ended (an episode cut at a stage boundary, or a cap that is not terminal)."""
+        cfg = self.config
+        reward = transition_reward(run.outcome, run.vel, run.next_vel, self.env_params)
+        terminal = is_terminal(run.outcome, cfg.cap_terminal)
+        follows = (
+            (run.pos[:, 1:] == run.next_pos[:, :-1]).all(-1)
+            & (run.vel[:, 1:] == run.next_vel[:, :-1]).all(-1)
+            & ~terminal[:, :-1]
+            & written[:, 1:]
+        )
+        first = jnp.ones((follows.shape[0], 1), bool)  # the sampled step itself
+        used = jnp.concatenate([first, jnp.cumsum(~follows, axis=1) == 0], 1)
+        steps = used.sum(1)
+        rows, last = jnp.arange(steps.shape[0]), steps - 1
+        discounted = (jnp.where(used, reward, 0.0) * cfg.gamma ** jnp.arange(cfg.n_step)).sum(1)
+        obs = self.env.observation(run.pos[:, 0], run.vel[:, 0])
+        next_obs = self.env.observation(run.next_pos[rows, last], run.next_vel[rows, last])
+        batch = (obs, run.action[:, 0].astype(jnp.int32), discounted, next_obs, terminal[rows, last])
+        return batch, jnp.float32(cfg.gamma) ** steps
+
     def new_priority(self, state: DQNState, items: Transition, region_priority: jax.Array) -> jax.Array:
         """Priorities of new transitions (leading axis k): region_priority (EPR, set by the
         caller), or the thesis's TD-based delta = (|Q_target(s, a) - (r + gamma max_a'
@@ -263,10 +298,15 @@ class DQN:
                 weight = weight / weight.max()
             else:  # EPR: no importance sampling weights (thesis section 4.3.2)
                 weight = jnp.ones(cfg.batch_size)
-        item = rb.gather(replay, self.env, index)
-        batch = self._batch(item)
+        if cfg.n_step == 1:  # static: the config is part of the compiled program
+            item = rb.gather(replay, self.env, index)
+            batch, discount = self._batch(item), cfg.gamma
+        else:
+            run, written = rb.gather_run(replay, self.env, index, cfg.n_step)
+            item = jax.tree.map(lambda x: x[:, 0], run)
+            batch, discount = self._n_step_batch(run, written)
         loss_fn = lambda params: td_loss(
-            self.q_values, params, state.target_params, *batch, weight, cfg.gamma, cfg.double
+            self.q_values, params, state.target_params, *batch, weight, discount, cfg.double
         )
         (loss, (td, q_sa)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
         updates, opt_state = self.optimizer.update(grads, state.opt_state, state.params)

@@ -175,6 +175,17 @@ def newest(replay: Replay, env: Racetrack, back: int = 0) -> Transition:
     return gather(replay, env, (replay.cursor - 1 - back) % replay.capacity)
 
 
+def gather_run(replay: Replay, env: Racetrack, index: jax.Array, n: int) -> tuple[Transition, jax.Array]:
+    """The transitions written at ``index`` and the n - 1 writes after it ([..., n] leaves,
+    ring order), and bool[..., n]: whether each was written after ``index``'s (one past the
+    newest has not been). Consecutive writes of one seed are consecutive steps of its
+    episodes (n-step targets read them so); where an episode ends is the caller's to find."""
+    offsets = jnp.arange(n, dtype=jnp.int32)
+    newer = (replay.cursor - 1 - index) % replay.capacity  # writes after index's
+    written = offsets <= newer[..., None]
+    return gather(replay, env, (index[..., None] + offsets) % replay.capacity), written
+
+
 def gather(replay: Replay, env: Racetrack, index: jax.Array) -> Transition:
     """The transitions at ``index``, with their next states rebuilt (region: None)."""
     row = replay.rows[index].astype(jnp.int32)

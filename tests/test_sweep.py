@@ -61,6 +61,7 @@ def test_the_screening_changes_only_its_named_options_against_the_committed_run(
     from it in its options only."""
     assert _changed_keys("EIDP-G_random_regions2__hansen-bigger__0.25", "screen-esr-plus") == {
         "EIDP-G frontier regions2": {"stage.strategy"},
+        "EIDP-G random regions2 n-step 3": {"dqn.n_step"},
         "EIDP-G random regions2 double": {"dqn.double"},
         "EIDP-G random regions2 layer norm": {"dqn.layer_norm"},
         "EIDP-G frontier regions2 joint double": {"stage.strategy", "stage.eidp_share", "dqn.double"},

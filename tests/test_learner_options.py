@@ -1,0 +1,195 @@
+"""The project's learner options beside the thesis's DQN and PPO (issue 34): double
+Q-learning, layer normalisation, n-step targets, normalised advantages."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from agents import replay as rb
+from agents.dqn import DQN, DQNConfig, td_loss
+from agents.loop import Transition
+from agents.networks import MLP
+from agents.ppo import PPO, PPOConfig
+from dsmc.esr import RunConfig, StageConfig, start_grp_curves
+from racetrack_jax import EnvParams, Racetrack, is_terminal, load_track, transition_reward
+
+NOISE = 0.1
+
+
+@pytest.fixture(scope="module")
+def env():
+    return Racetrack(load_track("barto-small"))
+
+
+def _episodes(env, params, count, rng):
+    """``count`` episodes of random actions and noise from random start cells, as the
+    transitions a seed writes (in order) and each one's episode number."""
+    steps, episode_of = [], []
+    for episode in range(count):
+        pos = env.track.start_cells[rng.integers(len(env.track.start_cells))]
+        _, state = env.reset_to(pos, (0, 0))
+        while True:
+            action, noisy = int(rng.integers(9)), bool(rng.random() < params.noise_prob)
+            _, after, _, done, info = env.step_with_noise(state, jnp.int32(action), jnp.bool_(noisy), params)
+            steps.append((np.asarray(state.pos), np.asarray(state.vel), action, noisy, int(info["outcome"])))
+            episode_of.append(episode)
+            state = after
+            if bool(done):
+                break
+    return steps, episode_of
+
+
+def _as_items(steps, env):
+    pos, vel, action, noisy, outcome = (np.array(column) for column in zip(*steps, strict=True))
+    next_pos, next_vel = env.next_state(
+        jnp.asarray(pos), jnp.asarray(vel), jnp.asarray(action), jnp.asarray(noisy)
+    )
+    return Transition(
+        pos=jnp.asarray(pos, jnp.int32), vel=jnp.asarray(vel, jnp.int32), action=jnp.asarray(action, jnp.int32),
+        noisy=jnp.asarray(noisy), next_pos=next_pos, next_vel=next_vel,
+        outcome=jnp.asarray(outcome, jnp.int32), region=jnp.zeros(len(steps), jnp.int32),
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("cap_terminal", [True, False])
+def test_n_step_targets_sum_the_episode_s_next_rewards_and_stop_where_it_ends(env, cap_terminal):
+    """For every stored transition, the n-step target's reward, discount, bootstrap state
+    and terminal flag are those of the next n steps of its own episode, cut at a terminal
+    step, at the newest transition (after the ring wrapped), and at the step cap, which
+    ends an episode without being terminal when ``cap_terminal`` is off."""
+    n, gamma, capacity = 4, 0.9, 64
+    params = EnvParams(noise_prob=0.3, max_steps=7)  # short episodes: many step caps
+    steps, episode_of = _episodes(env, params, 40, np.random.default_rng(0))
+    end = max(k for k, step in enumerate(steps) if step[4] == 0) + 1  # stop within an episode
+    steps, episode_of = steps[:end], episode_of[:end]
+    written = len(steps)
+    assert written > capacity  # the ring wrapped
+    items = _as_items(steps, env)
+    config = DQNConfig(batch_size=capacity, gamma=gamma, n_step=n, cap_terminal=cap_terminal)
+    learner = DQN(env, params, config, episodes=40)
+    replay = rb.replay_add(
+        rb.replay_init(capacity, jnp.int16), items, jnp.ones(written), jnp.ones(written, bool)
+    )
+    index = jnp.arange(capacity)
+    run, stored = rb.gather_run(replay, env, index, n)
+    (obs, action, reward, next_obs, terminal), discount = learner._n_step_batch(run, stored)
+
+    outcome = np.array([s[4] for s in steps])
+    terminal_of = np.asarray(is_terminal(jnp.asarray(outcome), cap_terminal))
+    step_reward = np.asarray(transition_reward(jnp.asarray(outcome), items.vel, items.next_vel, params))
+    cut = {"terminal": 0, "newest": 0, "episode": 0}
+    for slot in range(capacity):
+        w = max(written - capacity, 0) + (slot - written) % capacity  # the write held in this slot
+        m = 1
+        while m < n and w + m < written and episode_of[w + m] == episode_of[w] and not terminal_of[w + m - 1]:
+            m += 1
+        last = w + m - 1
+        reason = (
+            "terminal" if terminal_of[last] else "newest" if last == written - 1
+            else "episode" if m < n else None
+        )  # fmt: skip
+        if reason:
+            cut[reason] += 1
+        expected = sum(gamma**j * step_reward[w + j] for j in range(m))
+        np.testing.assert_allclose(float(reward[slot]), expected, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(float(discount[slot]), gamma**m, rtol=1e-6)
+        assert bool(terminal[slot]) == bool(terminal_of[last])
+        np.testing.assert_array_equal(obs[slot], env.observation(items.pos[w], items.vel[w]))
+        np.testing.assert_array_equal(
+            next_obs[slot], env.observation(items.next_pos[last], items.next_vel[last])
+        )
+        assert int(action[slot]) == steps[w][2]
+    # every way a run ends was exercised; without cap_terminal a capped episode is cut where
+    # the next one starts, with it at the cap's terminal step
+    assert cut["terminal"] > 0 and cut["newest"] > 0 and (cut["episode"] > 0) != cap_terminal, cut
+
+
+def test_one_step_target_is_the_n_step_target_with_n_equal_to_one(env):
+    """n_step = 1 takes the thesis's path; an n-step run of length 1 gives the same arrays."""
+    params = EnvParams(noise_prob=0.3, max_steps=7)
+    steps, _ = _episodes(env, params, 10, np.random.default_rng(1))
+    items = _as_items(steps, env)
+    replay = rb.replay_add(
+        rb.replay_init(256, jnp.int16), items, jnp.ones(len(steps)), jnp.ones(len(steps), bool)
+    )
+    index = jnp.arange(len(steps))
+    one = DQN(env, params, DQNConfig(batch_size=32), episodes=10)
+    single = one._batch(rb.gather(replay, env, index))
+    run, stored = rb.gather_run(replay, env, index, 1)
+    batch, discount = one._n_step_batch(run, stored)  # a run of length 1, through the n-step code
+    for a, b in zip(single, batch, strict=True):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_allclose(discount, 0.99, rtol=1e-6)
+
+
+@pytest.mark.slow
+def test_dqn_with_n_step_targets_learns(env):
+    """DQN with 3-step targets learns to reach the goal from random restarts on barto-small,
+    as the one-step DQN does (test_agents' DQN test asserts 0.8 there)."""
+    config = RunConfig(
+        map="barto-small", noise=NOISE, random_start=True, episodes=2000, seeds=2, snapshot_every=100,
+        stage=StageConfig(L=100, W=0, U=100), dqn=DQNConfig(eps_decay=0.995, n_step=3),
+    )  # fmt: skip
+    curves, carry, _ = start_grp_curves(config, jax.random.key(0))
+    assert curves.max(1).min() >= 0.8, curves.max(1)
+    assert (np.asarray(carry.learner.updates) > 0).all()
+
+
+def test_double_q_target_values_the_online_choice_with_the_target_network():
+    q_table = lambda params, obs: params[obs]  # a "network" that looks Q up by state
+    online = jnp.array([[0.0, 0.0, 0.0], [1.0, 5.0, 2.0]])  # at s' = 1 it chooses action 1
+    target = jnp.array([[0.0, 0.0, 0.0], [9.0, 3.0, 4.0]])  # and values it at 3 (its max: 9)
+    batch = (
+        jnp.array([0]),
+        jnp.array([0]),
+        jnp.array([1.0]),
+        jnp.array([1]),
+        jnp.array([False]),
+        jnp.ones(1),
+    )
+    for double, bootstrap in ((False, 9.0), (True, 3.0)):
+        _, (td, q_sa) = td_loss(q_table, online, target, *batch, 0.5, double)
+        np.testing.assert_allclose(td, 1.0 + 0.5 * bootstrap - 0.0)
+
+
+def test_layer_norm_makes_the_initial_network_blind_to_the_inputs_scale(env):
+    obs = env.observation(jnp.array([[3, 4]]), jnp.array([[1, -1]]))
+    for layer_norm in (False, True):
+        net = MLP(out=9, hidden=(16, 16), layer_norm=layer_norm)
+        params = net.init(jax.random.key(0), obs)
+        assert ("LayerNorm_0" in params["params"]) == layer_norm
+        # Dense's bias starts at 0, so at init only the normalised net ignores a scaled input
+        same = np.allclose(net.apply(params, obs), net.apply(params, 3.0 * obs), rtol=1e-4, atol=1e-5)
+        assert same == layer_norm
+
+
+def test_normalized_advantages_make_the_actor_update_blind_to_the_reward_scale(env):
+    """With ``normalize_advantages`` the actor's step is the same whether the rewards are
+    x1 or x10 (a critic that outputs 0, so that every advantage scales with the rewards);
+    with the raw advantages of Algorithm 4 it is not: Adam's step is blind to the loss's
+    scale, so what the reward scale changes is the entropy bonus's weight beside the
+    advantages (a weight of 1 here makes that visible)."""
+    rng = np.random.default_rng(0)
+    k = 4
+    pos = jnp.asarray(env.track.start_cells[rng.integers(0, len(env.track.start_cells), k)], jnp.int32)
+    rollout = Transition(
+        pos=pos, vel=jnp.zeros((k, 2), jnp.int32), action=jnp.asarray([0, 3, 5, 8], jnp.int32),
+        noisy=jnp.zeros(k, bool), next_pos=pos, next_vel=jnp.zeros((k, 2), jnp.int32),
+        outcome=jnp.asarray([0, 1, 2, 0], jnp.int32), region=jnp.zeros(k, jnp.int32),
+    )  # fmt: skip
+    actors = {}
+    for normalize in (False, True):
+        for scale in (1.0, 10.0):
+            params = EnvParams(noise_prob=NOISE, goal_reward=100.0 * scale, crash_reward=-20.0 * scale)
+            learner = PPO(env, params, PPOConfig(entropy=1.0, normalize_advantages=normalize), episodes=100)
+            state = learner.init(jax.random.key(0))
+            zero = jax.tree.map(jnp.zeros_like, state.critic_params)  # V = 0 everywhere
+            state = state.replace(critic_params=zero, critic_opt=learner.critic_opt.init(zero))
+            state = state.replace(rollout=rollout, logp=jnp.full(k, -np.log(9.0)), valid=jnp.ones(k, bool))
+            after = learner.update(state, jnp.zeros(0, jnp.uint32), jnp.bool_(True))
+            actors[normalize, scale] = after.actor_params
+    leaves = lambda tree: np.concatenate([np.ravel(x) for x in jax.tree.leaves(tree)])
+    same = lambda a, b: np.allclose(leaves(a), leaves(b), atol=1e-6)
+    assert same(actors[True, 1.0], actors[True, 10.0])
+    assert not same(actors[False, 1.0], actors[False, 10.0])
