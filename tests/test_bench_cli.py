@@ -34,6 +34,17 @@ def test_bad_arguments_exit_2(argv, capsys, tmp_path):
     assert exc.value.code == 2 and "error:" in capsys.readouterr().err
 
 
+def test_a_setting_the_library_refuses_is_one_error_line_before_any_timing(tmp_path, capsys):
+    """bench train's 5-seed EIDP run would run no stage in 100 episodes: RunConfig's
+    ValueError, as one error line and exit 2, before the timed rounds, and no JSON."""
+    assert main(["train", "--run-episodes", "100", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(
+        "python -m experiments.bench: error: method 'eidp' would never"
+    )
+    assert not list(tmp_path.iterdir())
+
+
 def test_replay_benchmark_writes_its_figures(tmp_path):
     assert main(["replay", "--log-capacity", "10", "--repeats", "1", "--out", str(tmp_path)]) == 0
     result = json.loads((tmp_path / "bench-replay.json").read_text())

@@ -66,7 +66,11 @@ def parse_args(argv):
 
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
-    result = MEASUREMENTS[args.name].run(args)
+    try:
+        result = MEASUREMENTS[args.name].run(args)
+    except ValueError as err:  # a setting the library refuses (its one validation layer): the arguments'
+        print(f"python -m experiments.bench: error: {err}", file=sys.stderr)
+        return 2
     harness.write_result(args.name, result, args.out)
     return 0
 

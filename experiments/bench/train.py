@@ -4,7 +4,8 @@ gradient and the Adam step), (a5) the same with 5 seeds vmapped, per seed, (at) 
 step with the target network's forward pass and soft update (Algorithm 2 lines 11-14 with
 no data handling), (at5) that with 5 seeds vmapped, per seed, (b) the training loop, (c)
 the loop with 5 seeds vmapped, per seed and per useful gradient step (idle seed slots
-count against it), (d) PPO environment steps per second. Interleaved rounds; medians.
+count against it), (b3) the loop with 3-step targets (``DQNConfig.n_step``), (d) PPO
+environment steps per second. Interleaved rounds; medians.
 The kernels per iteration of (at) and of the loop's chunk (4 steps and the update) are
 counted in the compiled programs: a figure that does not drift with the machine's load.
 (b)/(at) and (c)/(at5) are the loop's cost over the same arithmetic; (a) and (a5) leave
@@ -12,6 +13,7 @@ out the target network, which the loop must run, so (c)/(a5) is at least (at5)/(
 
 from __future__ import annotations
 
+import dataclasses
 import statistics
 import time
 
@@ -114,26 +116,41 @@ def loop_cost(env, params, learner, seeds: int, block_episodes: int, per: str = 
     return once, kernels
 
 
-def run_useful_fraction(map_name: str, noise: float, episodes: int, seeds: int, method: str) -> float:
-    """Useful / computed seed-steps of a whole run (``dsmc.esr.Run``, snapshots every 100)."""
-    from dsmc.esr import Run, RunConfig, StageConfig
+def useful_fraction_config(map_name: str, noise: float, episodes: int, seeds: int, method: str):
+    """The whole run whose useful fraction is measured (snapshots every 100); a ValueError
+    where the arguments make no such run."""
+    from dsmc.esr import RunConfig, StageConfig
 
     stage = {"method": method} | ({"strategy": "random", "limit": "single"} if method == "eidp" else {})
-    config = RunConfig(
+    return RunConfig(
         map=map_name, noise=noise, episodes=episodes, seeds=seeds, snapshot_every=100,
         stage=StageConfig(W=min(200, episodes), L=100, U=200, evaluation="exact", **stage),
         dqn=DQNConfig(eps_decay=0.995),
     )  # fmt: skip
+
+
+def run_useful_fraction(config) -> float:
+    """Useful / computed seed-steps of a whole run (``dsmc.esr.Run``)."""
+    from dsmc.esr import Run
+
     run = Run(config)
     out = [result for _, result in run.calls(run.init(jax.random.key(0)))]
     return sum(r.useful_steps for r in out) / sum(r.computed_steps for r in out)
 
 
 def run(args) -> dict:
+    whole_runs = {  # first: arguments that make no such run are refused before any timing
+        f"useful_fraction_{method}_{s}_seeds_{args.run_episodes}_episodes": useful_fraction_config(
+            args.map, args.noise, args.run_episodes, s, method
+        )
+        for method in ("none", "eidp")
+        for s in (3, 5)
+    }
     env = Racetrack(load_track(args.map))
     params = EnvParams(noise_prob=args.noise)
     config = DQNConfig(capacity=1 << 20)
     learner = DQN(env, params, config, episodes=100_000)
+    three_step = DQN(env, params, dataclasses.replace(config, n_step=3), episodes=100_000)
     n_seeds = 5
     ppo = PPO(env, params, PPOConfig(), episodes=100_000)
     work = []
@@ -144,18 +161,13 @@ def run(args) -> dict:
         "at5": bare_cost(learner, args.updates, n_seeds, with_target=True),
         "b": loop_cost(env, params, learner, 1, args.block_episodes),
         "c": loop_cost(env, params, learner, n_seeds, args.block_episodes, work=work),
+        "b3": loop_cost(env, params, three_step, 1, args.block_episodes),
         "ppo_step": loop_cost(env, params, ppo, 1, args.block_episodes, per="step"),
     }
     kernels = {name: k for name, (_, k) in measured.items()}
     times = interleaved({name: once for name, (once, _) in measured.items()}, args.repeats)
     med = {name: statistics.median(t) for name, t in times.items()}
-    fractions = {
-        f"useful_fraction_{method}_{s}_seeds_{args.run_episodes}_episodes": run_useful_fraction(
-            args.map, args.noise, args.run_episodes, s, method
-        )
-        for method in ("none", "eidp")
-        for s in (3, 5)
-    }
+    fractions = {name: run_useful_fraction(config) for name, config in whole_runs.items()}
     return {
         "map": args.map,
         "noise_prob": args.noise,
@@ -166,6 +178,8 @@ def run(args) -> dict:
         "at5_gradient_step_with_target_network_per_seed_5_seeds": med["at5"],
         "b_loop_seconds_per_gradient_step": med["b"],
         "c_loop_seconds_per_gradient_step_per_seed_5_seeds": med["c"],
+        "b3_loop_seconds_per_gradient_step_3_step_targets": med["b3"],
+        "ratio_b3_to_b": median_ratio(times, "b3", "b"),
         "ratio_b_to_a": median_ratio(times, "b", "a"),
         "ratio_c_to_b": median_ratio(times, "c", "b"),
         "ratio_a5_to_a": median_ratio(times, "a5", "a"),
