@@ -1,6 +1,7 @@
 """Each run's best snapshot start cell by start cell, from a finished run's kept files."""
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -40,3 +41,24 @@ def test_a_run_records_the_versions_and_the_cpu_it_ran_with(finished_tiny_run):
     process = finished_tiny_run.summary["process"]
     assert process["jax"] == jax.__version__ and process["python"] == platform.python_version()
     assert process["cpu"] and process["backend"] == jax.default_backend()
+
+
+def test_a_run_records_the_commit_of_the_code_it_ran(finished_tiny_run, tmp_path):
+    """The summary names the checkout's commit (where the tests run from one), and a folder
+    that is not the top of a checkout (one inside it, or none) names none."""
+    import subprocess
+
+    from experiments.sweep.runner import SOURCE_ROOT, source_commit
+
+    try:
+        head = subprocess.run(
+            ["git", "-C", str(SOURCE_ROOT), "rev-parse", "--show-toplevel", "HEAD"],
+            capture_output=True, text=True, check=True,
+        ).stdout.split()  # fmt: skip
+    except (OSError, subprocess.CalledProcessError):
+        pytest.skip("not a git checkout")
+    if Path(head[0]).resolve() != SOURCE_ROOT:
+        pytest.skip("the package is not imported from the top of a checkout")
+    process = finished_tiny_run.summary["process"]
+    assert process["commit"] == head[1] and isinstance(process["tree_modified"], bool)
+    assert source_commit(SOURCE_ROOT / "experiments") == {} and source_commit(tmp_path) == {}

@@ -7,6 +7,7 @@ import importlib.metadata
 import os
 import platform
 import socket
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -142,10 +143,33 @@ def run_job(job: Job, out: Path, final_eval: str = "exact", label: str = "", dis
     return summary
 
 
+SOURCE_ROOT = Path(__file__).resolve().parents[2]  # the checkout this package was imported from
+
+
+def source_commit(root: Path = SOURCE_ROOT) -> dict:
+    """The git commit of the source tree at ``root`` and whether its tracked files differ
+    from it (``tree_modified``), so that a kept result names the code that made it; {} where
+    ``root`` is not the top of a git checkout (an installed copy, or one inside another
+    repository, whose commit would not be this code's)."""
+    git = lambda *args: subprocess.run(
+        ["git", "-C", str(root), *args], capture_output=True, text=True, timeout=30, check=True
+    ).stdout.strip()
+    try:
+        if Path(git("rev-parse", "--show-toplevel")).resolve() != Path(root).resolve():
+            return {}
+        return {
+            "commit": git("rev-parse", "HEAD"),
+            "tree_modified": git("status", "--porcelain", "-uno") != "",
+        }
+    except (OSError, subprocess.SubprocessError):
+        return {}
+
+
 def process_info() -> dict:
     """Where and with what a run executed: its process, host, CPU, the Python, JAX, jaxlib,
-    NumPy, flax and optax versions and the JAX backend, and (in a Ray worker) its Ray node.
-    In the summary, not the config: a run resumed under a newer JAX is the same experiment."""
+    NumPy, flax and optax versions, the JAX backend, the source commit (``source_commit``),
+    and (in a Ray worker) its Ray node. In the summary, not the config: a run resumed under
+    a newer JAX is the same experiment; the commit is that of the process that finished it."""
     versions = {
         name: importlib.metadata.version(name) for name in ("jax", "jaxlib", "numpy", "flax", "optax")
     }
@@ -157,6 +181,7 @@ def process_info() -> dict:
         "python": platform.python_version(),
         "backend": jax.default_backend(),
         **versions,
+        **source_commit(),
     }
     ray = sys.modules.get("ray")
     if ray is not None and ray.is_initialized():
