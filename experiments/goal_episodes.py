@@ -6,8 +6,10 @@ The per-episode records of a finished run (its ``call-*.npz``, not kept in ``res
 say how every training episode ended and where it started. Per seed: the goal episodes,
 those from the original start states (the start line; ``region`` < the number of original
 states), the first goal episode and the first from the start line (1-based episode
-numbers, None where there was none). ``--json-dir`` writes one ``<run>.json`` each, the
-small record that ``results/`` keeps of it.
+numbers, None where there was none); and per tenth of training, the share of its episodes
+that ended at the goal, in a crash, at the step cap or beyond the speed bound, and their
+mean length (a policy that learned to run out the clock shows as the step cap's share).
+``--json-dir`` writes one ``<run>.json`` each, the small record that ``results/`` keeps of it.
 """
 
 from __future__ import annotations
@@ -22,7 +24,9 @@ from experiments.sweep.errors import SweepError, command
 from experiments.sweep.files import atomic_write_json
 from experiments.sweep.folder import RunFolder
 from experiments.sweep.presets import job_from_record
-from racetrack_jax import GOAL_REACHED, load_track
+from racetrack_jax import GOAL_REACHED, OUTCOME_NAMES, RUNNING, load_track
+
+STRETCHES = 10  # equal stretches of training in the outcome shares: tenths
 
 
 def episode_table(folder: RunFolder, name: str) -> np.ndarray:
@@ -39,6 +43,20 @@ def episode_table(folder: RunFolder, name: str) -> np.ndarray:
 def _first(mask: np.ndarray) -> int | None:
     hits = np.flatnonzero(mask)
     return int(hits[0]) + 1 if hits.size else None
+
+
+def outcome_shares(outcome: np.ndarray, length: np.ndarray, parts: int = STRETCHES) -> dict:
+    """Per outcome but "running" (its name with "_" for spaces) and per seed, the share of the
+    episodes of each of ``parts`` equal stretches of training that ended so, and their mean
+    length (``mean_length``); ``outcome`` and ``length`` are [S, episodes]."""
+    stretches = np.array_split(np.arange(outcome.shape[1]), parts)
+    per = lambda values: [[round(float(np.mean(v[idx])), 4) for idx in stretches] for v in values]
+    shares = {
+        name.replace(" ", "_"): per(outcome == code)
+        for code, name in enumerate(OUTCOME_NAMES)
+        if code != RUNNING
+    }
+    return shares | {"mean_length": per(length)}
 
 
 def goal_episodes(folder: RunFolder) -> dict:
@@ -70,6 +88,7 @@ def goal_episodes(folder: RunFolder) -> dict:
         "goal_from_start": [int(g.sum()) for g in from_start],
         "first_goal": [_first(g) for g in goal],
         "first_goal_from_start": [_first(g) for g in from_start],
+        "tenths": outcome_shares(outcome, episode_table(folder, "length")),
     }
 
 
@@ -90,7 +109,8 @@ def main(argv=None) -> int:
         print(
             f"{r['agent']:<30} {r['map']:<14} seeds {r['seeds']}: goal episodes {r['goal']} "
             f"(from the start line {r['goal_from_start']}), first {r['first_goal']} "
-            f"(from the start line {r['first_goal_from_start']})"
+            f"(from the start line {r['first_goal_from_start']}); step-cap share by tenth, mean over "
+            f"seeds: {np.round(np.mean(r['tenths']['step_cap'], 0), 2).tolist()}"
         )
         if args.json_dir is not None:
             args.json_dir.mkdir(parents=True, exist_ok=True)

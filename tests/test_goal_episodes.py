@@ -43,6 +43,12 @@ def test_goal_episodes_count_the_records_and_refuse_an_unfinished_run(tmp_path, 
     assert record["goal"] == [3, 0] and record["goal_from_start"] == [2, 0]
     assert record["first_goal"] == [37, None] and record["first_goal_from_start"] == [91, None]
     assert "goal episodes [3, 0]" in capsys.readouterr().out
+    tenths = record["tenths"]  # 20 episodes each: goals at 37, 91, 151 fall in tenths 1, 4, 7
+    assert tenths["goal"] == [[0.05 * (t in (1, 4, 7)) for t in range(10)], [0.0] * 10]
+    assert tenths["crash"] == [[1 - 0.05 * (t in (1, 4, 7)) for t in range(10)], [1.0] * 10]
+    assert tenths["step_cap"] == tenths["beyond_bound"] == [[0.0] * 10] * 2
+    length = goal_episodes.episode_table(run, "length")
+    assert tenths["mean_length"][1][9] == round(float(length[1, 180:].mean()), 4) > 0
 
     sorted(run.path.glob("call-*.npz"))[-1].unlink()
     assert goal_episodes.main([str(run.path)]) == 2
