@@ -58,7 +58,9 @@ class DQNConfig:
     over the m <= n stored steps that follow the sampled one within its episode (no
     bootstrap when step m - 1 is terminal): the goal's reward reaches the start line in
     1/n of the updates, where hansen-bigger's runs find the goal late and are still rising
-    at 100,000 episodes (docs/esr-plus.md). The steps are the behaviour policy's, used
+    at 100,000 episodes; screened there it made discovery worse, the crash penalty
+    travelling back before any goal reward and the policy running out the clock
+    (docs/esr-plus.md). The steps are the behaviour policy's, used
     without off-policy correction, as Rainbow does; DQNPR's stored priority stays the
     one-step TD error (the later steps are not known when a transition is stored)."""
 
