@@ -13,13 +13,12 @@ its training concentrated there.
 """
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
 
 from experiments.sweep.errors import SweepError
-from experiments.sweep.files import check_json_target
+from experiments.sweep.files import atomic_write_json, check_json_target
 from racetrack_jax import load_track
 
 CENTRE = 31  # river-deadend's middle column (63 wide; the start line spans 29-33)
@@ -72,7 +71,7 @@ def main(argv=None) -> None:
             )
             print(f"{name} {partition}: {text}")
     if args.json:
-        args.json.write_text(json.dumps(records, indent=1) + "\n")
+        atomic_write_json(args.json, records)
 
 
 if __name__ == "__main__":

@@ -29,15 +29,18 @@ from racetrack_jax import GOAL_REACHED, OUTCOME_NAMES, RUNNING, load_track
 STRETCHES = 10  # equal stretches of training in the outcome shares: tenths
 
 
-def episode_table(folder: RunFolder, name: str) -> np.ndarray:
-    """One per-episode record of every seed, [S, episodes], in episode order."""
-    parts = []
+def episode_tables(folder: RunFolder, *names: str) -> dict[str, np.ndarray]:
+    """Per-episode records of every seed, each [S, episodes] in episode order, from one
+    pass over the call files."""
+    parts = {name: [] for name in names}
     for i in range(folder.n_calls):
-        block = np.asarray(folder.read_call(i).records[name])  # [blocks, S, L]
-        parts.append(block.transpose(1, 0, 2).reshape(block.shape[1], -1))
-    if not parts:
+        records = folder.read_call(i).records
+        for name in names:
+            block = np.asarray(records[name])  # [blocks, S, L]
+            parts[name].append(block.transpose(1, 0, 2).reshape(block.shape[1], -1))
+    if folder.n_calls == 0:
         raise SweepError(f"{folder.path} has no call files: its per-episode records are gone")
-    return np.concatenate(parts, 1)
+    return {name: np.concatenate(blocks, 1) for name, blocks in parts.items()}
 
 
 def _first(mask: np.ndarray) -> int | None:
@@ -67,7 +70,8 @@ def goal_episodes(folder: RunFolder) -> dict:
         raise SweepError(f"{folder.path} has no config.json: not a run folder")
     job = job_from_record(stored)
     cfg = job.config
-    outcome, region = episode_table(folder, "outcome"), episode_table(folder, "region")
+    tables = episode_tables(folder, "outcome", "region", "length")
+    outcome, region = tables["outcome"], tables["region"]
     if outcome.shape[1] != cfg.episodes:
         raise SweepError(
             f"{folder.path} holds {outcome.shape[1]} of its {cfg.episodes} episodes: run it to the end first"
@@ -88,7 +92,7 @@ def goal_episodes(folder: RunFolder) -> dict:
         "goal_from_start": [int(g.sum()) for g in from_start],
         "first_goal": [_first(g) for g in goal],
         "first_goal_from_start": [_first(g) for g in from_start],
-        "tenths": outcome_shares(outcome, episode_table(folder, "length")),
+        "tenths": outcome_shares(outcome, tables["length"]),
     }
 
 

@@ -47,7 +47,7 @@ def test_goal_episodes_count_the_records_and_refuse_an_unfinished_run(tmp_path, 
     assert tenths["goal"] == [[0.05 * (t in (1, 4, 7)) for t in range(10)], [0.0] * 10]
     assert tenths["crash"] == [[1 - 0.05 * (t in (1, 4, 7)) for t in range(10)], [1.0] * 10]
     assert tenths["step_cap"] == tenths["beyond_bound"] == [[0.0] * 10] * 2
-    length = goal_episodes.episode_table(run, "length")
+    length = goal_episodes.episode_tables(run, "length")["length"]
     assert tenths["mean_length"][1][9] == round(float(length[1, 180:].mean()), 4) > 0
 
     sorted(run.path.glob("call-*.npz"))[-1].unlink()
