@@ -248,3 +248,24 @@ def test_a_plain_run_has_its_state_space_too():
     plain, staged = _run(method="none"), _run(method="eid")
     assert plain.hooks is None and plain.space.size == staged.space.size > 0
     np.testing.assert_array_equal(plain.space.pos, staged.space.pos)
+
+
+@pytest.mark.slow
+def test_a_longer_run_begins_as_the_shorter_one():
+    """The 'more episodes' lever (preset screen-esr-plus-long) compares a run of 2N episodes
+    with the committed run of N on the same seeds: with uniform replay (its capacity set by
+    the run's length when unset) and the per-episode schedules, the longer run's first N
+    episodes are the shorter run's, record for record."""
+    stage = StageConfig(
+        W=100, L=100, U=200, evaluation="exact", method="eidp", strategy="random", limit="single"
+    )
+    dqn = dataclasses.replace(FAST_DQN, capacity=None)
+    config = RunConfig(
+        map="barto-small", noise=0.1, episodes=200, seeds=1, stage=stage, dqn=dqn, snapshot_every=100
+    )
+    short, long = Run(config), Run(dataclasses.replace(config, episodes=400))
+    assert long.learner.capacity == 2 * short.learner.capacity
+    _, a = _execute(short)
+    _, b = _execute(long)
+    for ra, rb in zip(a, b[: len(a)], strict=True):
+        jax.tree.map(np.testing.assert_array_equal, (ra.records, ra.params), (rb.records, rb.params))

@@ -64,7 +64,10 @@ def test_the_screening_changes_only_its_named_options_against_the_committed_run(
         "EIDP-G random regions2 n-step 3": {"dqn.n_step"},
         "EIDP-G random regions2 double": {"dqn.double"},
         "EIDP-G random regions2 layer norm": {"dqn.layer_norm"},
-        "EIDP-G frontier regions2 joint double": {"stage.strategy", "stage.eidp_share", "dqn.double"},
+        "EIDP-G random regions2 joint double": {"stage.eidp_share", "dqn.double"},
+    }
+    assert _changed_keys("EIDP-G_random_regions2_joint__hansen-bigger__0.25", "screen-esr-plus-long") == {
+        "EIDP-G random regions2 joint": {"episodes"},
     }
     assert _changed_keys("EPRP-G_random_max__maze__0.25", "screen-esr-plus-maze") == {
         "EPRP-G random max double": {"dqn.double"},
