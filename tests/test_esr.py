@@ -81,7 +81,20 @@ def test_eidp_pseudo_start_share_follows_psi():
     )  # fmt: skip
     _, out = _execute(joint)
     region = np.concatenate([r.records["region"] for r in out])
-    assert (region[1:] >= joint.n_orig).mean() > 0.6
+    joint_orig = (region[1:] < joint.n_orig).mean()
+    # joint-floor gives the originals psi_max of the starts where joint gives them less
+    floor = Run(
+        dataclasses.replace(
+            joint.config, stage=dataclasses.replace(joint.config.stage, eidp_share="joint-floor")
+        )
+    )
+    _, out = _execute(floor)
+    region = np.concatenate([r.records["region"] for r in out])
+    floor_orig = (region[1:] < floor.n_orig).mean()
+    assert joint_orig < 0.15 and abs(floor_orig - 0.3) < 0.08, (
+        joint_orig,
+        floor_orig,
+    )  # 300 starts: sd 0.026
 
 
 @pytest.mark.slow

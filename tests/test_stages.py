@@ -32,6 +32,13 @@ def test_formulas():
     joint = eidp_probs(e, beta, jnp.array([0.2, 0.9]), valid, 0.3, 0.2, share="joint")
     both = np.array([*(0.7 * w), 0.3 * (1 - 0.2 + 0.2) * 1.0, 0.0])
     np.testing.assert_allclose(joint, both / both.sum(), rtol=1e-6)
+    # joint-floor: joint, with the originals' total raised to psi_max where it is below
+    same = eidp_probs(e, beta, jnp.array([0.2, 0.9]), valid, 0.3, 0.2, share="joint-floor", psi_max=0.2)
+    np.testing.assert_allclose(same, joint, rtol=1e-6)  # the originals hold 0.66 >= 0.2
+    floored = eidp_probs(e, beta, jnp.array([0.2, 0.9]), valid, 0.3, 0.2, share="joint-floor", psi_max=0.8)
+    np.testing.assert_allclose(floored, [*(0.8 * w / w.sum()), 0.2, 0.0], rtol=1e-6)
+    alone = eidp_probs(e, beta, jnp.zeros(2), jnp.zeros(2, bool), 0.3, 0.2, share="joint-floor", psi_max=0.8)
+    np.testing.assert_allclose(alone, [*(w / w.sum()), 0.0, 0.0], rtol=1e-6)
     # no pseudo states yet: everything on the originals
     np.testing.assert_allclose(
         eidp_probs(e, beta, jnp.zeros(2), jnp.zeros(2, bool), 0.3, 0.2)[:3], w / w.sum(), rtol=1e-6

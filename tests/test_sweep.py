@@ -63,6 +63,7 @@ def test_the_screening_changes_only_its_named_options_against_the_committed_run(
         "EIDP-G frontier regions2": {"stage.strategy"},
         "EIDP-G random regions2 n-step 3": {"dqn.n_step"},
         "EIDP-G random regions2 double": {"dqn.double"},
+        "EIDP-G random regions2 joint floor": {"stage.eidp_share"},
         "EIDP-G random regions2 layer norm": {"dqn.layer_norm"},
         "EIDP-G random regions2 joint double": {"stage.eidp_share", "dqn.double"},
     }

@@ -21,7 +21,7 @@ METHODS = ("none", "eid", "epr", "eidp", "eprp")
 PROPERTIES = ("grp", "return")
 ENGINES = ("smc", "exact")
 MAX_EPISODES = 10**8  # the most episodes a stage schedule may name (the thesis's runs: 4 x 10^5)
-EIDP_SHARES = ("psi", "joint")
+EIDP_SHARES = ("psi", "joint", "joint-floor")
 CANDIDATE_SETS = ("set", "multiset")
 
 
@@ -50,6 +50,13 @@ class StageConfig:
     together, each pseudo region with beta = 1 and each original with beta = 1 / n (a choice
     the text does not make), then scales by 1 - psi and psi and renormalises; the many
     pseudo regions then take most of the starts whatever psi is.
+    ``joint-floor`` (the project's option) is ``joint`` with the originals' share raised to
+    at least psi_max where it falls below: the guarantee the text's clip of psi gives them
+    ("to ensure exploration and avoid instability", section 5.2). Under ``joint`` the
+    start line of hansen-bigger took 1-3% of the starts from the first selection to the end
+    (its curves' pseudo share, 0.97-1.00), so the policy was trained from where it is
+    judged almost only through pseudo states; with the floor, 0.8 of the starts stay
+    pseudo states (four times the text's 0.2 while E(J_O) is 0) and 0.2 the start line.
     ``candidates``: ``set`` (default) holds each visited state once, as Algorithm 7 line 1
     and section 5.2 say ("initialize set of candidates C", "add it to the set"): the
     random strategy's chance to pick a state and the crash strategy's group sizes do not
@@ -176,22 +183,36 @@ def eid_probs(e: jax.Array, beta: jax.Array, eps_p: float, valid: jax.Array | No
     return weight / jnp.maximum(weight.sum(), 1e-30)
 
 
-def eidp_probs(e_orig, beta_orig, e_pseudo, valid_pseudo, psi, eps_p, share: str = "psi") -> jax.Array:
+def eidp_probs(
+    e_orig, beta_orig, e_pseudo, valid_pseudo, psi, eps_p, share: str = "psi", psi_max: float = 0.2
+) -> jax.Array:
     """p'(J) = (1 - psi) p(J) on original, psi p(J) on pseudo regions (section 5.2); all
     mass on the originals while there are no pseudo states. ``share``: ``psi``: p within
     each group (the pseudo share is psi); ``joint``: p over all regions together, then
-    scaled and renormalised (see ``StageConfig``)."""
+    scaled and renormalised; ``joint-floor``: ``joint`` with the originals' total at least
+    ``psi_max`` (see ``StageConfig``)."""
     share_p = jnp.where(valid_pseudo.any(), psi, 0.0)
-    if share == "joint":
+    if share in ("joint", "joint-floor"):
         beta = jnp.concatenate([beta_orig, jnp.ones_like(e_pseudo)])
         valid = jnp.concatenate([jnp.ones_like(e_orig, bool), valid_pseudo])
         p = eid_probs(jnp.concatenate([e_orig, e_pseudo]), beta, eps_p, valid)
         n = e_orig.shape[0]
         scaled = jnp.concatenate([(1 - share_p) * p[:n], share_p * p[n:]])
-        return scaled / jnp.maximum(scaled.sum(), 1e-30)
+        joint = scaled / jnp.maximum(scaled.sum(), 1e-30)
+        return _originals_at_least(joint, n, psi_max) if share == "joint-floor" else joint
     p_orig = eid_probs(e_orig, beta_orig, eps_p)
     p_pseudo = eid_probs(e_pseudo, jnp.ones_like(e_pseudo), eps_p, valid_pseudo)
     return jnp.concatenate([(1 - share_p) * p_orig, share_p * p_pseudo])
+
+
+def _originals_at_least(p: jax.Array, n: int, floor: float) -> jax.Array:
+    """``p`` with its first ``n`` entries' total raised to ``floor`` where it is below, each
+    group rescaled within itself (no pseudo mass: unchanged)."""
+    orig = p[:n].sum()
+    target = jnp.maximum(orig, floor)
+    return jnp.concatenate(
+        [p[:n] * target / jnp.maximum(orig, 1e-30), p[n:] * (1 - target) / jnp.maximum(1 - orig, 1e-30)]
+    )
 
 
 def eprp_probs(mu_orig, valid_pseudo) -> jax.Array:
@@ -235,7 +256,9 @@ def _placed(starts, pseudo):
 
 def _eidp(cfg, starts, e_orig, beta, pseudo):
     """EIDP (Algorithm 7 with EID): p'(J) over originals and pseudo states."""
-    prob = eidp_probs(e_orig, beta, pseudo.e, pseudo.valid, pseudo.psi, cfg.eps_p, cfg.eidp_share)
+    prob = eidp_probs(
+        e_orig, beta, pseudo.e, pseudo.valid, pseudo.psi, cfg.eps_p, cfg.eidp_share, cfg.psi_max
+    )
     return _placed(starts, pseudo).with_prob(prob)
 
 
