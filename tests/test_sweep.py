@@ -10,7 +10,7 @@ from dsmc.esr import Run
 from experiments.sweep.budget import space_memory
 from experiments.sweep.errors import SweepError
 from experiments.sweep.files import atomic_write_json
-from experiments.sweep.presets import build_jobs, load_preset
+from experiments.sweep.presets import build_jobs, load_preset, select_agents
 
 
 def test_presets_expand_to_the_thesis_grids():
@@ -126,12 +126,26 @@ def test_a_grid_that_cannot_fit_in_memory_is_refused_before_it_starts(tmp_path):
         (["--preset", str(TINY), "--episodes", "150"], "must be a multiple of L"),
         (["--preset", str(TINY), "--seeds", "0"], "--seeds must be at least 1"),
         (["--preset", str(TINY), "--maps", "maze:abc"], "--maps maze:abc: noise 'abc' is not a number"),
+        (
+            ["--preset", str(TINY), "--agents", "DQM"],
+            "--agents 'DQM': no such agent type in this grid; did you",
+        ),
+        (["--preset", str(TINY), "--agents", ""], "--agents '': no such agent type"),
     ],
 )
 def test_bad_input_exits_2_with_a_message(tmp_path, args, message):
     result = sweep_main(*args, "--out", str(tmp_path / "out"))
     assert result.returncode == 2 and message in result.stderr
     assert not (tmp_path / "out" / "results.csv").exists()
+
+
+def test_agents_picks_agent_types_of_the_grid_in_its_order():
+    jobs = build_jobs(load_preset(str(TINY)))
+    names = list(dict.fromkeys(j.agent for j in jobs))
+    assert len(names) == 2
+    (second,) = select_agents(jobs, [names[1]])
+    assert second.agent == names[1] and second == [j for j in jobs if j.agent == names[1]][0]
+    assert select_agents(jobs, [names[1], f" {names[0]}"]) == jobs  # the preset's order
 
 
 def test_malformed_preset_and_unknown_strategy(tmp_path):

@@ -19,7 +19,7 @@ from experiments.sweep.executors import LocalExecutor, RayExecutor, default_jobs
 from experiments.sweep.files import config_changes
 from experiments.sweep.folder import SweepFolder
 from experiments.sweep.lock import FolderLock
-from experiments.sweep.presets import Job, build_jobs, job_record, load_preset, preset_names
+from experiments.sweep.presets import Job, build_jobs, job_record, load_preset, preset_names, select_agents
 from experiments.sweep.runner import run_job
 
 DESCRIPTION = package.__doc__.split("\n\nModules:")[0]
@@ -39,6 +39,11 @@ def parse_args(argv):
     )
     parser.add_argument(
         "--maps", help="comma-separated maps, each optionally NAME:NOISE (default: the preset's)"
+    )
+    parser.add_argument(
+        "--agents",
+        help="comma-separated agent type names of the preset to run (default: all; the results table "
+        "still lists every finished run of --out)",
     )
     parser.add_argument("--seeds", type=int, help="seeds per agent type and map (default: the preset's)")
     parser.add_argument("--episodes", type=int, help="training episodes per run (default: the preset's)")
@@ -124,6 +129,8 @@ def main(argv=None, report: Callable[[Path], Path] | None = None) -> int:
         preset = load_preset(args.preset)
         maps = args.maps.split(",") if args.maps else None
         jobs = build_jobs(preset, maps, args.seeds, args.episodes)
+        if args.agents is not None:
+            jobs = select_agents(jobs, args.agents.split(","))
         if not jobs:
             raise SweepError(f"no agent of preset {args.preset} runs on the maps {args.maps}")
         placed = {"shard_seeds": True} if args.shard_seeds else {}

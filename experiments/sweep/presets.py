@@ -278,6 +278,21 @@ def build_jobs(
     return jobs
 
 
+def select_agents(jobs: list[Job], names: list[str]) -> list[Job]:
+    """The jobs of the agent types ``names`` (``--agents``), in the preset's order; a name
+    the grid does not hold is a SweepError listing the ones it does (the nearest first)."""
+    known = list(dict.fromkeys(j.agent for j in jobs))
+    wanted = [n.strip() for n in names]
+    for name in wanted:
+        if name not in known:
+            near = difflib.get_close_matches(name, known, n=1)
+            hint = f"did you mean {near[0]!r}? " if near else ""
+            raise SweepError(
+                f"--agents {name!r}: no such agent type in this grid; {hint}agent types: {', '.join(known)}"
+            )
+    return [j for j in jobs if j.agent in wanted]
+
+
 def config_dict(config: RunConfig) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(config)))
 
