@@ -1,0 +1,94 @@
+"""What a learner of the discounted return can reach from the start line: per map and
+setting of a results folder's runs, the maximum initial GRP (``dsmc.optimal``'s
+``grp``, the optimum the runs' shares are of) beside the initial GRP of the policy that
+maximises the expected discounted return (``return_policy``), the objective DQN and PPO
+train for at the runs' rewards and discount.
+
+    python -m experiments.ceilings RESULTS_FOLDER [--json OUT]
+
+The two optima differ: at gamma < 1 the return-optimal policy drives faster than the safest
+one and crashes more (section 2.4's rewards give a crash -20 and the goal 100). Its GRP is
+the most a learner can reach that converges to what it is trained for, so "95% of the
+optimum" (issue 34) is within reach of such a learner only where this share is above 0.95.
+Exact, from rest at each start cell, a fresh episode of max_steps steps; no training.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+import dsmc
+from experiments.sweep.errors import SweepError, command
+from experiments.sweep.files import atomic_write_json, check_json_target
+from experiments.sweep.folder import SweepFolder
+from experiments.sweep.presets import job_from_record
+from racetrack_jax import Racetrack, load_track
+
+
+def _start_line_mean(values) -> float:
+    """The mean over the start cells: the initial value under the uniform start."""
+    return float(np.asarray(values).mean())
+
+
+def ceiling(map_name: str, params) -> dict:
+    """The start line's mean GRP and return under the GRP-optimal and the return-optimal
+    policies of ``map_name`` at ``params`` (``racetrack_jax.EnvParams``)."""
+    env = Racetrack(load_track(map_name))
+    best = dsmc.optimal(env, params)
+    cells = env.track.start_cells
+    rest = np.zeros_like(cells)
+    by_return = dsmc.exact(env, params, best.return_policy)
+    by_grp = dsmc.exact(env, params, best.grp_policy)
+    grp_max = _start_line_mean(best.grp_at(cells, rest))
+    grp_of_return = _start_line_mean(by_return.grp_at(cells, rest))
+    return {
+        "map": map_name,
+        "noise": float(params.noise_prob),
+        "discount": float(params.discount),
+        "max_initial_grp": grp_max,
+        "return_optimal_initial_grp": grp_of_return,
+        "return_optimal_share": grp_of_return / grp_max if grp_max > 0 else float("nan"),
+        "max_initial_return": _start_line_mean(best.return_at(cells, rest)),
+        "grp_optimal_initial_return": _start_line_mean(by_grp.return_at(cells, rest)),
+    }
+
+
+def folder_ceilings(folder: SweepFolder) -> list[dict]:
+    """``ceiling`` once per (map, environment parameters) of the folder's finished runs,
+    with the runs of each."""
+    settings: dict[tuple, list[str]] = {}
+    for slug in folder.finished():
+        job = job_from_record(folder.run(slug).stored_config())
+        params = job.config.env_params.replace(random_start=False)
+        settings.setdefault((job.map, params), []).append(slug)
+    return [{**ceiling(name, params), "runs": runs} for (name, params), runs in settings.items()]
+
+
+@command
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m experiments.ceilings", allow_abbrev=False)
+    parser.add_argument("folder", type=Path, help="a results folder (holding run folders)")
+    parser.add_argument("--json", type=Path, help="write the rows to this file")
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    if not args.folder.is_dir():
+        raise SweepError(f"{args.folder} is not a folder")
+    check_json_target(args.json)
+    rows = folder_ceilings(SweepFolder(args.folder))
+    for r in rows:
+        print(
+            f"{r['map']:<16} noise {r['noise']:<5g} gamma {r['discount']:<5g} max initial GRP "
+            f"{r['max_initial_grp']:.4f}  the return-optimal policy's {r['return_optimal_initial_grp']:.4f} "
+            f"({r['return_optimal_share']:.3f} of it)  max return {r['max_initial_return']:.2f}, "
+            f"the GRP-optimal policy's {r['grp_optimal_initial_return']:.2f}  ({len(r['runs'])} runs)"
+        )
+    if args.json is not None:
+        atomic_write_json(args.json, rows)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,31 @@
+"""The return-optimal policy's GRP beside the maximum, for a results folder's settings."""
+
+import json
+
+import pytest
+
+from experiments import ceilings
+
+
+def test_the_return_optimal_policy_reaches_at_most_the_maximum_grp(tmp_path, capsys, finished_tiny_run):
+    out = tmp_path / "ceilings.json"
+    assert ceilings.main([str(finished_tiny_run.folder.parent), "--json", str(out)]) == 0
+    (row,) = json.loads(out.read_text())
+    assert row["runs"] == [finished_tiny_run.job.slug]
+    assert row["noise"] == pytest.approx(finished_tiny_run.job.config.noise)
+    # the maximum is the optimum the run's final evaluation divides by (another code path)
+    assert row["max_initial_grp"] == pytest.approx(
+        finished_tiny_run.summary["row"]["optimal_initial_grp"], abs=1e-6
+    )
+    assert 0 < row["return_optimal_initial_grp"] <= row["max_initial_grp"] + 1e-6
+    assert row["return_optimal_share"] == pytest.approx(
+        row["return_optimal_initial_grp"] / row["max_initial_grp"]
+    )
+    assert row["grp_optimal_initial_return"] <= row["max_initial_return"] + 1e-3
+    assert "the return-optimal policy's" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("args", [["missing-folder"], [".", "--json", "."]])
+def test_bad_arguments_get_one_error_line(args, capsys):
+    assert ceilings.main(args) == 2
+    assert capsys.readouterr().err.startswith("error:")
