@@ -129,10 +129,10 @@ def main(argv=None, report: Callable[[Path], Path] | None = None) -> int:
         preset = load_preset(args.preset)
         maps = args.maps.split(",") if args.maps else None
         jobs = build_jobs(preset, maps, args.seeds, args.episodes)
-        if args.agents is not None:
-            jobs = select_agents(jobs, args.agents.split(","))
         if not jobs:
             raise SweepError(f"no agent of preset {args.preset} runs on the maps {args.maps}")
+        if args.agents is not None:
+            jobs = select_agents(jobs, args.agents.split(","))
         placed = {"shard_seeds": True} if args.shard_seeds else {}
         placed |= {"first_seed": args.first_seed} if args.first_seed is not None else {}
         if placed:
