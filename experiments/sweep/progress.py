@@ -26,10 +26,11 @@ from rich.table import Column
 
 @dataclasses.dataclass(frozen=True)
 class CallStats:
-    """What one training call reports (seed means at its last block): the useful share of
-    its seed-steps, E(J_O) and psi (None before the first stage), the pseudo frontier at
-    its last U-stage (min / 10th percentile / median distance; None where it ran none), the
-    mean loss and the largest |Q|."""
+    """What one training call reports: the useful share of its seed-steps; E(J_O) and psi,
+    seed means at its last block (None before the first stage); the pseudo frontier at its
+    last U-stage, each of min / 10th percentile / median goal distance the least over seeds
+    (how near any seed's pseudo states have come; the curves keep each seed's; None where it
+    ran none); the mean loss and the largest |Q|."""
 
     useful: float
     e_orig: float | None

@@ -66,7 +66,7 @@ def call_stats(result: CallResult) -> CallStats:
         e_orig, psi = float(records["e_orig"][-1].mean()), float(records["psi"][-1].mean())
     pseudo = result.selections.get("frontier_pseudo")  # [selections, S, 3]
     if pseudo is not None and len(pseudo) and np.isfinite(pseudo[-1]).any():
-        frontier = tuple(float(x) for x in np.nanmin(pseudo[-1], 0))  # min / 10th pct / median
+        frontier = tuple(float(x) for x in np.nanmin(pseudo[-1], 0))  # each the least over seeds
     return CallStats(
         result.useful_fraction, e_orig, psi, frontier, float(records["loss"].mean()),
         float(records["q_abs_max"].max()),
