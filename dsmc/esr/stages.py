@@ -53,10 +53,12 @@ class StageConfig:
     ``joint-floor`` (the project's option) is ``joint`` with the originals' share raised to
     at least psi_max where it falls below: the guarantee the text's clip of psi gives them
     ("to ensure exploration and avoid instability", section 5.2). Under ``joint`` the
-    start line of hansen-bigger took 1-3% of the starts from the first selection to the end
-    (its curves' pseudo share, 0.97-1.00), so the policy was trained from where it is
-    judged almost only through pseudo states; with the floor, 0.8 of the starts stay
+    start line of hansen-bigger took about 1% of the starts from the first selection to the
+    end (its curves' pseudo share: 0.99 per seed), so the policy was trained from where it
+    is judged almost only through pseudo states; with the floor, 0.8 of the starts stay
     pseudo states (four times the text's 0.2 while E(J_O) is 0) and 0.2 the start line.
+    Screened there (3 seeds), it did not help: 0.68 / 0.82 / 0.78 of the optimum against
+    joint's 0.81 / 0.83 / 0.83, half of it reached later (docs/esr-plus.md).
     ``candidates``: ``set`` (default) holds each visited state once, as Algorithm 7 line 1
     and section 5.2 say ("initialize set of candidates C", "add it to the set"): the
     random strategy's chance to pick a state and the crash strategy's group sizes do not
