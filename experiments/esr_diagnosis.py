@@ -5,9 +5,11 @@ whether the best came in the last tenth of training (still rising), and how far 
 falls back after it first passed 0.5 (the last tenth's mean, the share of later snapshots
 under a quarter of the optimum):
 
-    python -m experiments.esr_diagnosis results/reproduction [--json FILE]
+    python -m experiments.esr_diagnosis results/reproduction [--agents A,B] [--json FILE] [--figure FILE.png]
 
-It reads what ``collect`` keeps, so it runs on the committed results alone.
+``--figure`` draws every seed's snapshots (share of the optimum) per run, with lines at
+0.5 and 0.95 of the optimum. It reads what ``collect`` keeps, so it runs on the committed
+results alone.
 """
 
 from __future__ import annotations
@@ -48,25 +50,60 @@ def seed_record(episodes: np.ndarray, grp: np.ndarray, optimum: float) -> dict:
     }
 
 
-def diagnose(folder: Path) -> list[dict]:
-    """One record per finished run of ``folder`` that keeps its curves: agent, map, noise,
-    optimum and each seed's ``seed_record``."""
+def _snapshot_runs(folder: Path):
+    """(run name, summary row, snapshot episodes [T], initial GRP [T, S], optimum) of each
+    finished run of ``folder`` that keeps its curves and optimum."""
     sweep = SweepFolder(folder)
-    out = []
     for name in sweep.finished():
         run = sweep.run(name)
         row, curves = run.summary()["row"], run.read_curves()
         optimum = float(row.get("optimal_initial_grp", float("nan")))
         if curves is None or "snapshot_initial_grp" not in curves or not optimum > 0:
             continue
-        episodes, grp = np.asarray(curves["snapshot_episode"]), np.asarray(curves["snapshot_initial_grp"])
+        yield (
+            name,
+            row,
+            np.asarray(curves["snapshot_episode"]),
+            np.asarray(curves["snapshot_initial_grp"]),
+            optimum,
+        )
+
+
+def diagnose(folder: Path, agents: list[str] | None = None) -> list[dict]:
+    """One record per finished run of ``folder`` (of the agent types ``agents``, default
+    all) that keeps its curves: agent, map, noise, optimum, each seed's ``seed_record`` and
+    its snapshots' shares of the optimum (``shares`` [T, S] at ``snapshot_episodes``)."""
+    out = []
+    for name, row, episodes, grp, optimum in _snapshot_runs(folder):
+        if agents is not None and row["agent"] not in agents:
+            continue
         seeds = [seed_record(episodes, grp[:, s], optimum) for s in range(grp.shape[1])]
         out.append({"folder": str(folder), "run": name, "agent": row["agent"], "map": row["map"],
                     "noise": float(row["noise"]), "optimum": optimum, "episodes": int(row["episodes"]),
-                    "seeds": seeds})  # fmt: skip
+                    "seeds": seeds, "snapshot_episodes": episodes.tolist(),
+                    "shares": (grp / optimum).round(4).tolist()})  # fmt: skip
     if not out:
-        raise SweepError(f"{folder} holds no finished run with its curves and optimum")
+        which = "" if agents is None else f" of the agent types {', '.join(agents)}"
+        raise SweepError(f"{folder} holds no finished run{which} with its curves and optimum")
     return out
+
+
+def figure(records: list[dict]):
+    """Every seed's snapshots per run (``figures.every_seed``), in the records' order."""
+    from experiments import figures
+
+    runs = [
+        figures.SeedCurves(
+            f"{r['agent']} ({Path(r['folder']).name})",
+            np.asarray(r["snapshot_episodes"]),
+            np.asarray(r["shares"]),
+        )
+        for r in records
+    ]
+    maps = ", ".join(dict.fromkeys(f"{r['map']} (noise {r['noise']:g})" for r in records))
+    return figures.every_seed(
+        runs, f"exact initial GRP of every snapshot, each seed, {maps}", "share of the optimum", (HALF, 0.95)
+    )
 
 
 def _cell(values: list, fmt: str) -> str:
@@ -100,13 +137,24 @@ def main(argv=None) -> int:
     parser.add_argument(
         "folders", nargs="+", type=Path, help="results folders (a sweep's --out, or a kept one)"
     )
+    parser.add_argument("--agents", help="comma-separated agent types: only their runs (default: all)")
     parser.add_argument("--json", type=Path, help="also write the records to this file")
+    parser.add_argument(
+        "--figure", type=Path, help="also draw every seed of every run into this .png (and .pdf)"
+    )
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     check_json_target(args.json)
-    records = [r for folder in args.folders for r in diagnose(folder)]
+    if args.figure is not None and (args.figure.suffix != ".png" or not args.figure.parent.is_dir()):
+        raise SweepError(f"--figure {args.figure}: a .png file in an existing folder")
+    agents = None if args.agents is None else [a.strip() for a in args.agents.split(",")]
+    records = [r for folder in args.folders for r in diagnose(folder, agents)]
     print(table(records))
     if args.json is not None:
         atomic_write_json(args.json, records)
+    if args.figure is not None:
+        from experiments.figures import save
+
+        save(figure(records), args.figure.parent, args.figure.stem)
     return 0
 
 

@@ -147,6 +147,41 @@ def curves(panels: list[Panel], title: str, columns: int = 2):
     return fig
 
 
+@dataclass(frozen=True)
+class SeedCurves:
+    """One run's per-seed curve: x [T] and y [T, S], every seed drawn as its own line."""
+
+    label: str
+    x: np.ndarray
+    y: np.ndarray
+
+
+def every_seed(
+    runs: list[SeedCurves], title: str, ylabel: str, levels: tuple[float, ...] = (), columns: int = 3
+):
+    """One panel per run, each seed a line of its own (seed 0, 1, ... in one colour order in
+    every panel) on shared axes, and dotted horizontal lines at ``levels``: a figure that
+    hides no seed behind a mean."""
+    rows = -(-len(runs) // columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(4.6 * columns, 3.1 * rows), squeeze=False, sharey=True)
+    for ax, run in zip(axes.ravel(), runs, strict=False):
+        y = np.asarray(run.y, dtype=float).reshape(len(run.x), -1)
+        for seed in range(y.shape[1]):
+            ax.plot(run.x, y[:, seed], lw=1.0, color=plt.get_cmap("tab10")(seed), label=f"seed {seed}")
+        for level in levels:
+            ax.axhline(level, color="black", lw=0.7, ls=":")
+        ax.set_title(run.label, fontsize="medium")
+        ax.set_xlabel("episode")
+    for ax in axes[:, 0]:
+        ax.set_ylabel(ylabel)
+    for ax in axes.ravel()[len(runs) :]:
+        ax.axis("off")
+    axes.ravel()[0].legend(fontsize="small", frameon=False, loc="upper left")
+    fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
 def heatmap(track: Track, values: np.ndarray, title: str, label: str, log: bool = False, unit_range=False):
     """Per-cell values over the track (``racetrack_jax.render.draw_heatmap``); counts that
     span orders of magnitude on a log scale, so that the start cells do not make the rest

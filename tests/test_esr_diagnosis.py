@@ -44,3 +44,26 @@ def test_the_command_tables_every_kept_run_and_refuses_a_folder_without_one(tmp_
     assert folder.returncode == 2 and "is a folder: name a file" in folder.stderr
     empty = sweep_main(str(tmp_path / "none"), command=main)
     assert empty.returncode == 2 and "holds no finished run" in empty.stderr
+
+
+def test_agents_pick_runs_and_the_figure_draws_every_seed(tmp_path):
+    for agent, grp in (("EIDP", [[0.0, 0.1], [0.3, 0.2]]), ("DQN", [[0.0, 0.0], [0.0, 0.05]])):
+        run = tmp_path / "kept" / f"{agent}__maze__0.25"
+        run.mkdir(parents=True)
+        row = {"agent": agent, "map": "maze", "noise": 0.25, "episodes": 2000, "optimal_initial_grp": 0.5}
+        atomic_write_json(run / "summary.json", {"row": row, "best_by_seed": {}})
+        atomic_savez(
+            run / "curves.npz", snapshot_episode=np.array([1000, 2000]), snapshot_initial_grp=np.array(grp)
+        )
+    out, picture = tmp_path / "causes.json", tmp_path / "seeds.png"
+    result = sweep_main(
+        str(tmp_path / "kept"), "--agents", "EIDP", "--json", str(out), "--figure", str(picture), command=main
+    )
+    assert result.returncode == 0, result.stderr
+    (record,) = json.loads(out.read_text())
+    assert record["agent"] == "EIDP" and record["shares"] == [[0.0, 0.2], [0.6, 0.4]]
+    assert picture.stat().st_size > 0 and picture.with_suffix(".pdf").stat().st_size > 0
+    missing = sweep_main(str(tmp_path / "kept"), "--agents", "PPO", command=main)
+    assert missing.returncode == 2 and "no finished run of the agent types PPO" in missing.stderr
+    bad = sweep_main(str(tmp_path / "kept"), "--figure", str(tmp_path / "seeds.jpg"), command=main)
+    assert bad.returncode == 2 and "--figure" in bad.stderr and not (tmp_path / "seeds.jpg").exists()
