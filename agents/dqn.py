@@ -62,7 +62,13 @@ class DQNConfig:
     travelling back before any goal reward and the policy running out the clock
     (docs/esr-plus.md). The steps are the behaviour policy's, used
     without off-policy correction, as Rainbow does; DQNPR's stored priority stays the
-    one-step TD error (the later steps are not known when a transition is stored)."""
+    one-step TD error (the later steps are not known when a transition is stored).
+    ``lr_end``: the learning rate falls linearly from ``lr`` at the first episode to
+    ``lr_end`` at the run's last (by finished episodes, as DQNPR's beta anneals; None keeps
+    ``lr``, the thesis's). Adam's step is linear in its rate, so the update is Adam's at
+    ``lr`` scaled by the rate's fall: on hansen-bigger every screened type, once it found
+    the goal, plateaued at about 0.8 of the optimum with snapshots 1,000 episodes apart
+    moving by up to 0.7 of it (docs/esr-plus.md), the noise a falling rate damps."""
 
     lr: float = 8e-4
     batch_size: int = 512
@@ -84,6 +90,7 @@ class DQNConfig:
     double: bool = False
     layer_norm: bool = False
     n_step: int = 1
+    lr_end: float | None = None
 
     def __post_init__(self):
         check_fields(self, DQN_FIELDS)
@@ -116,6 +123,7 @@ DQN_FIELDS = {
     "double": Flag(),
     "layer_norm": Flag(),
     "n_step": Number(1, 100, whole=True),
+    "lr_end": Number(0.0, 1e12, optional=True),
 }
 
 
@@ -312,6 +320,9 @@ class DQN:
         )
         (loss, (td, q_sa)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
         updates, opt_state = self.optimizer.update(grads, state.opt_state, state.params)
+        if cfg.lr_end is not None:  # static: without it the thesis's program is unchanged
+            progress = jnp.minimum(state.episodes / self.episodes, 1.0)
+            updates = jax.tree.map(lambda u: u * (1.0 + (cfg.lr_end / cfg.lr - 1.0) * progress), updates)
         params = optax.apply_updates(state.params, updates)
         ready = active & (replay.size >= cfg.batch_size)
         if cfg.replay == "td" and cfg.per_refresh:

@@ -193,3 +193,27 @@ def test_normalized_advantages_make_the_actor_update_blind_to_the_reward_scale(e
     same = lambda a, b: np.allclose(leaves(a), leaves(b), atol=1e-6)
     assert same(actors[True, 1.0], actors[True, 10.0])
     assert not same(actors[False, 1.0], actors[False, 10.0])
+
+
+def test_a_falling_learning_rate_is_adam_at_the_rate_the_run_has_reached(env):
+    """lr_end: after half of the run's episodes, lr 1e-3 falling to 0 takes the step that Adam
+    at 5e-4 takes from the same state and minibatch; at the first episode, Adam's at 1e-3."""
+    params = EnvParams(noise_prob=NOISE)
+    steps, _ = _episodes(env, params, 30, np.random.default_rng(1))
+    items = _as_items(steps, env)
+    words = jnp.arange(32, dtype=jnp.uint32) * jnp.uint32(2654435761)
+
+    def stepped(lr, lr_end=None, episodes=0):
+        learner = DQN(
+            env, params, DQNConfig(lr=lr, lr_end=lr_end, batch_size=32, capacity=4096), episodes=100
+        )
+        state = learner.init(jax.random.key(0))
+        replay = rb.replay_add(state.replay, items, jnp.ones(len(steps)), jnp.ones(len(steps), bool))
+        state = state.replace(replay=replay, episodes=jnp.int32(episodes))
+        return learner.update(state, words, jnp.bool_(True)).params
+
+    leaves = lambda tree: np.concatenate([np.ravel(x) for x in jax.tree.leaves(tree)])
+    falling = leaves(stepped(1e-3, lr_end=0.0, episodes=50))
+    np.testing.assert_allclose(falling, leaves(stepped(5e-4, episodes=50)), rtol=1e-5, atol=1e-7)
+    assert not np.allclose(falling, leaves(stepped(1e-3, episodes=50)), rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(leaves(stepped(1e-3, lr_end=0.0)), leaves(stepped(1e-3)), rtol=1e-5, atol=1e-7)

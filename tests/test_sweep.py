@@ -70,6 +70,12 @@ def test_the_screening_changes_only_its_named_options_against_the_committed_run(
     assert _changed_keys("EIDP-G_random_regions2_joint__hansen-bigger__0.25", "screen-esr-plus-long") == {
         "EIDP-G random regions2 joint": {"episodes"},
     }
+    assert _changed_keys(
+        "EIDP-G_random_regions2_joint__hansen-bigger__0.25", "screen-esr-plus-precision"
+    ) == {
+        "EIDP-G random regions2 joint lr falling": {"dqn.lr_end"},
+        "EIDP-G random regions2 joint wide": {"dqn.hidden"},
+    }
     assert _changed_keys("EPRP-G_random_max__maze__0.25", "screen-esr-plus-maze") == {
         "EPRP-G random max double": {"dqn.double"},
         "EPRP-G random max layer norm": {"dqn.layer_norm"},
