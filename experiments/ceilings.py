@@ -4,7 +4,7 @@ setting of a results folder's runs, the maximum initial GRP (``dsmc.optimal``'s
 maximises the expected discounted return (``return_policy``), the objective DQN and PPO
 train for at the runs' rewards and discount.
 
-    python -m experiments.ceilings RESULTS_FOLDER [--json OUT]
+    python -m experiments.ceilings RESULTS_FOLDER [RESULTS_FOLDER ...] [--json OUT]
 
 The two optima differ: at gamma < 1 the return-optimal policy drives faster than the safest
 one and crashes more (section 2.4's rewards give a crash -20 and the goal 100). Its GRP is
@@ -57,34 +57,42 @@ def ceiling(map_name: str, params) -> dict:
     }
 
 
-def folder_ceilings(folder: SweepFolder) -> list[dict]:
-    """``ceiling`` once per (map, environment parameters) of the folder's finished runs,
-    with the runs of each."""
+def folder_ceilings(folders: list[Path]) -> list[dict]:
+    """``ceiling`` once per (map, environment parameters) of the folders' finished runs,
+    with the runs of each (``folder/run``)."""
     settings: dict[tuple, list[str]] = {}
-    for slug in folder.finished():
-        job = job_from_record(folder.run(slug).stored_config())
-        params = job.config.env_params.replace(random_start=False)
-        settings.setdefault((job.map, params), []).append(slug)
+    for path in folders:
+        folder = SweepFolder(path)
+        for slug in folder.finished():
+            job = job_from_record(folder.run(slug).stored_config())
+            params = job.config.env_params.replace(random_start=False)
+            settings.setdefault((job.map, params), []).append(f"{path.name}/{slug}")
     return [{**ceiling(name, params), "runs": runs} for (name, params), runs in settings.items()]
+
+
+def line(r: dict) -> str:
+    """One setting's ceilings as a line of text."""
+    return (
+        f"{r['map']:<16} noise {r['noise']:<5g} gamma {r['discount']:<5g} max initial GRP "
+        f"{r['max_initial_grp']:.4f}  the return-optimal policy's {r['return_optimal_initial_grp']:.4f} "
+        f"({r['return_optimal_share']:.3f} of it)  max return {r['max_initial_return']:.2f}, "
+        f"the GRP-optimal policy's {r['grp_optimal_initial_return']:.2f}  ({len(r['runs'])} runs)"
+    )
 
 
 @command
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m experiments.ceilings", allow_abbrev=False)
-    parser.add_argument("folder", type=Path, help="a results folder (holding run folders)")
+    parser.add_argument("folders", nargs="+", type=Path, help="results folders (holding run folders)")
     parser.add_argument("--json", type=Path, help="write the rows to this file")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
-    if not args.folder.is_dir():
-        raise SweepError(f"{args.folder} is not a folder")
+    if missing := [str(f) for f in args.folders if not f.is_dir()]:
+        raise SweepError(f"not a folder: {', '.join(missing)}")
     check_json_target(args.json)
-    rows = folder_ceilings(SweepFolder(args.folder))
-    for r in rows:
-        print(
-            f"{r['map']:<16} noise {r['noise']:<5g} gamma {r['discount']:<5g} max initial GRP "
-            f"{r['max_initial_grp']:.4f}  the return-optimal policy's {r['return_optimal_initial_grp']:.4f} "
-            f"({r['return_optimal_share']:.3f} of it)  max return {r['max_initial_return']:.2f}, "
-            f"the GRP-optimal policy's {r['grp_optimal_initial_return']:.2f}  ({len(r['runs'])} runs)"
-        )
+    rows = folder_ceilings(args.folders)
+    if not rows:
+        raise SweepError(f"no finished run in {', '.join(map(str, args.folders))}")
+    print("\n".join(map(line, rows)))
     if args.json is not None:
         atomic_write_json(args.json, rows)
     return 0

@@ -11,7 +11,7 @@ def test_the_return_optimal_policy_reaches_at_most_the_maximum_grp(tmp_path, cap
     out = tmp_path / "ceilings.json"
     assert ceilings.main([str(finished_tiny_run.folder.parent), "--json", str(out)]) == 0
     (row,) = json.loads(out.read_text())
-    assert row["runs"] == [finished_tiny_run.job.slug]
+    assert row["runs"] == [f"{finished_tiny_run.folder.parent.name}/{finished_tiny_run.job.slug}"]
     assert row["noise"] == pytest.approx(finished_tiny_run.job.config.noise)
     # the maximum is the optimum the run's final evaluation divides by (another code path)
     assert row["max_initial_grp"] == pytest.approx(
@@ -25,7 +25,7 @@ def test_the_return_optimal_policy_reaches_at_most_the_maximum_grp(tmp_path, cap
     assert "the return-optimal policy's" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("args", [["missing-folder"], [".", "--json", "."]])
+@pytest.mark.parametrize("args", [["missing-folder"], [".", "--json", "."], ["tests"]])
 def test_bad_arguments_get_one_error_line(args, capsys):
     assert ceilings.main(args) == 2
     assert capsys.readouterr().err.startswith("error:")
