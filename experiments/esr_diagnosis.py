@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments import figures
 from experiments.sweep.errors import SweepError, command
 from experiments.sweep.files import atomic_write_json, check_json_target
 from experiments.sweep.folder import SweepFolder
@@ -51,8 +52,8 @@ def seed_record(episodes: np.ndarray, grp: np.ndarray, optimum: float) -> dict:
 
 
 def _snapshot_runs(folder: Path):
-    """(run name, summary row, snapshot episodes [T], initial GRP [T, S], optimum) of each
-    finished run of ``folder`` that keeps its curves and optimum."""
+    """(run name, summary row, snapshot episodes [T], initial GRP [T, S], optimum, the S
+    seeds) of each finished run of ``folder`` that keeps its curves and optimum."""
     sweep = SweepFolder(folder)
     for name in sweep.finished():
         run = sweep.run(name)
@@ -60,12 +61,15 @@ def _snapshot_runs(folder: Path):
         optimum = float(row.get("optimal_initial_grp", float("nan")))
         if curves is None or "snapshot_initial_grp" not in curves or not optimum > 0:
             continue
+        first = int((run.stored_config() or {}).get("first_seed", 0))  # no config: seeds from 0
+        grp = np.asarray(curves["snapshot_initial_grp"])
         yield (
             name,
             row,
             np.asarray(curves["snapshot_episode"]),
-            np.asarray(curves["snapshot_initial_grp"]),
+            grp,
             optimum,
+            list(range(first, first + grp.shape[1])),
         )
 
 
@@ -74,13 +78,13 @@ def diagnose(folder: Path, agents: list[str] | None = None) -> list[dict]:
     all) that keeps its curves: agent, map, noise, optimum, each seed's ``seed_record`` and
     its snapshots' shares of the optimum (``shares`` [T, S] at ``snapshot_episodes``)."""
     out = []
-    for name, row, episodes, grp, optimum in _snapshot_runs(folder):
+    for name, row, episodes, grp, optimum, seed_ids in _snapshot_runs(folder):
         if agents is not None and row["agent"] not in agents:
             continue
         seeds = [seed_record(episodes, grp[:, s], optimum) for s in range(grp.shape[1])]
         out.append({"folder": str(folder), "run": name, "agent": row["agent"], "map": row["map"],
                     "noise": float(row["noise"]), "optimum": optimum, "episodes": int(row["episodes"]),
-                    "seeds": seeds, "snapshot_episodes": episodes.tolist(),
+                    "seeds": seeds, "seed_ids": seed_ids, "snapshot_episodes": episodes.tolist(),
                     "shares": (grp / optimum).round(4).tolist()})  # fmt: skip
     if not out:
         which = "" if agents is None else f" of the agent types {', '.join(agents)}"
@@ -90,13 +94,12 @@ def diagnose(folder: Path, agents: list[str] | None = None) -> list[dict]:
 
 def figure(records: list[dict]):
     """Every seed's snapshots per run (``figures.every_seed``), in the records' order."""
-    from experiments import figures
-
     runs = [
         figures.SeedCurves(
             f"{r['agent']} ({Path(r['folder']).name})",
             np.asarray(r["snapshot_episodes"]),
             np.asarray(r["shares"]),
+            tuple(r["seed_ids"]),
         )
         for r in records
     ]
@@ -152,9 +155,7 @@ def main(argv=None) -> int:
     if args.json is not None:
         atomic_write_json(args.json, records)
     if args.figure is not None:
-        from experiments.figures import save
-
-        save(figure(records), args.figure.parent, args.figure.stem)
+        figures.save(figure(records), args.figure.parent, args.figure.stem)
     return 0
 
 

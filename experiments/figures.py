@@ -149,25 +149,27 @@ def curves(panels: list[Panel], title: str, columns: int = 2):
 
 @dataclass(frozen=True)
 class SeedCurves:
-    """One run's per-seed curve: x [T] and y [T, S], every seed drawn as its own line."""
+    """One run's per-seed curve: x [T] and y [T, S], every seed drawn as its own line,
+    labelled by ``seeds`` (the run's seed numbers)."""
 
     label: str
     x: np.ndarray
     y: np.ndarray
+    seeds: tuple[int, ...]
 
 
 def every_seed(
     runs: list[SeedCurves], title: str, ylabel: str, levels: tuple[float, ...] = (), columns: int = 3
 ):
-    """One panel per run, each seed a line of its own (seed 0, 1, ... in one colour order in
-    every panel) on shared axes, and dotted horizontal lines at ``levels``: a figure that
+    """One panel per run, each seed a line of its own (a seed number one colour in every
+    panel) on shared axes, and dotted horizontal lines at ``levels``: a figure that
     hides no seed behind a mean."""
     rows = -(-len(runs) // columns)
     fig, axes = plt.subplots(rows, columns, figsize=(4.6 * columns, 3.1 * rows), squeeze=False, sharey=True)
     for ax, run in zip(axes.ravel(), runs, strict=False):
         y = np.asarray(run.y, dtype=float).reshape(len(run.x), -1)
-        for seed in range(y.shape[1]):
-            ax.plot(run.x, y[:, seed], lw=1.0, color=plt.get_cmap("tab10")(seed), label=f"seed {seed}")
+        for column, seed in enumerate(run.seeds):
+            ax.plot(run.x, y[:, column], lw=1.0, color=plt.get_cmap("tab10")(seed % 10), label=f"seed {seed}")
         for level in levels:
             ax.axhline(level, color="black", lw=0.7, ls=":")
         ax.set_title(run.label, fontsize="medium")
@@ -176,7 +178,8 @@ def every_seed(
         ax.set_ylabel(ylabel)
     for ax in axes.ravel()[len(runs) :]:
         ax.axis("off")
-    axes.ravel()[0].legend(fontsize="small", frameon=False, loc="upper left")
+    for ax in axes.ravel()[: len(runs)]:  # runs may hold other seeds
+        ax.legend(fontsize="x-small", frameon=False, loc="upper left")
     fig.suptitle(title)
     fig.tight_layout()
     return fig

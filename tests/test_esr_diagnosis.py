@@ -55,6 +55,9 @@ def test_agents_pick_runs_and_the_figure_draws_every_seed(tmp_path):
         atomic_savez(
             run / "curves.npz", snapshot_episode=np.array([1000, 2000]), snapshot_initial_grp=np.array(grp)
         )
+        atomic_write_json(
+            run / "config.json", {"agent": agent, "first_seed": 6}
+        )  # the figure names seeds 6, 7
     out, picture = tmp_path / "causes.json", tmp_path / "seeds.png"
     result = sweep_main(
         str(tmp_path / "kept"), "--agents", "EIDP", "--json", str(out), "--figure", str(picture), command=main
@@ -62,6 +65,7 @@ def test_agents_pick_runs_and_the_figure_draws_every_seed(tmp_path):
     assert result.returncode == 0, result.stderr
     (record,) = json.loads(out.read_text())
     assert record["agent"] == "EIDP" and record["shares"] == [[0.0, 0.2], [0.6, 0.4]]
+    assert record["seed_ids"] == [6, 7]
     assert picture.stat().st_size > 0 and picture.with_suffix(".pdf").stat().st_size > 0
     missing = sweep_main(str(tmp_path / "kept"), "--agents", "PPO", command=main)
     assert missing.returncode == 2 and "no finished run of the agent types PPO" in missing.stderr
