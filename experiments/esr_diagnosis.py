@@ -51,41 +51,28 @@ def seed_record(episodes: np.ndarray, grp: np.ndarray, optimum: float) -> dict:
     }
 
 
-def _snapshot_runs(folder: Path):
-    """(run name, summary row, snapshot episodes [T], initial GRP [T, S], optimum, the S
-    seeds) of each finished run of ``folder`` that keeps its curves and optimum."""
+def diagnose(folder: Path, agents: list[str] | None = None) -> list[dict]:
+    """One record per finished run of ``folder`` (of the agent types ``agents``, default
+    all) that keeps its curves: agent, map, noise, optimum, each seed's ``seed_record``,
+    the seeds' numbers and its snapshots' shares of the optimum (``shares`` [T, S] at
+    ``snapshot_episodes``)."""
     sweep = SweepFolder(folder)
+    out = []
     for name in sweep.finished():
         run = sweep.run(name)
         row, curves = run.summary()["row"], run.read_curves()
         optimum = float(row.get("optimal_initial_grp", float("nan")))
         if curves is None or "snapshot_initial_grp" not in curves or not optimum > 0:
             continue
-        first = int((run.stored_config() or {}).get("first_seed", 0))  # no config: seeds from 0
-        grp = np.asarray(curves["snapshot_initial_grp"])
-        yield (
-            name,
-            row,
-            np.asarray(curves["snapshot_episode"]),
-            grp,
-            optimum,
-            list(range(first, first + grp.shape[1])),
-        )
-
-
-def diagnose(folder: Path, agents: list[str] | None = None) -> list[dict]:
-    """One record per finished run of ``folder`` (of the agent types ``agents``, default
-    all) that keeps its curves: agent, map, noise, optimum, each seed's ``seed_record`` and
-    its snapshots' shares of the optimum (``shares`` [T, S] at ``snapshot_episodes``)."""
-    out = []
-    for name, row, episodes, grp, optimum, seed_ids in _snapshot_runs(folder):
         if agents is not None and row["agent"] not in agents:
             continue
+        episodes, grp = np.asarray(curves["snapshot_episode"]), np.asarray(curves["snapshot_initial_grp"])
+        first = int((run.stored_config() or {}).get("first_seed", 0))  # no config: seeds from 0
         seeds = [seed_record(episodes, grp[:, s], optimum) for s in range(grp.shape[1])]
         out.append({"folder": str(folder), "run": name, "agent": row["agent"], "map": row["map"],
                     "noise": float(row["noise"]), "optimum": optimum, "episodes": int(row["episodes"]),
-                    "seeds": seeds, "seed_ids": seed_ids, "snapshot_episodes": episodes.tolist(),
-                    "shares": (grp / optimum).round(4).tolist()})  # fmt: skip
+                    "seeds": seeds, "seed_ids": list(range(first, first + grp.shape[1])),
+                    "snapshot_episodes": episodes.tolist(), "shares": (grp / optimum).round(4).tolist()})  # fmt: skip
     if not out:
         which = "" if agents is None else f" of the agent types {', '.join(agents)}"
         raise SweepError(f"{folder} holds no finished run{which} with its curves and optimum")

@@ -91,10 +91,8 @@ def test_eidp_pseudo_start_share_follows_psi():
     _, out = _execute(floor)
     region = np.concatenate([r.records["region"] for r in out])
     floor_orig = (region[1:] < floor.n_orig).mean()
-    assert joint_orig < 0.15 and abs(floor_orig - 0.3) < 0.08, (
-        joint_orig,
-        floor_orig,
-    )  # 300 starts: sd 0.026
+    assert joint_orig < 0.15, joint_orig
+    assert abs(floor_orig - 0.3) < 0.08, floor_orig  # 300 starts: sd 0.026
 
 
 @pytest.mark.slow
