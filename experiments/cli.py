@@ -23,6 +23,10 @@ COMMANDS = {
     "start-cells": ("experiments.start_cells", "each run's best snapshot start cell by start cell"),
     "goal-episodes": ("experiments.goal_episodes", "each seed's goal episodes from a run's call files"),
     "esr-diagnosis": ("experiments.esr_diagnosis", "what holds finished runs back, from their kept curves"),
+    "snapshot-average": (
+        "experiments.snapshot_average",
+        "a finished run's snapshots scored with their parameters averaged over nearby ones",
+    ),
     "ceilings": ("experiments.ceilings", "the return-optimal policy's GRP beside the maximum, per setting"),
     "ppo-diagnosis": (
         "experiments.ppo_diagnosis",

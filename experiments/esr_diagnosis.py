@@ -69,7 +69,7 @@ def diagnose(folder: Path, agents: list[str] | None = None) -> list[dict]:
         episodes, grp = np.asarray(curves["snapshot_episode"]), np.asarray(curves["snapshot_initial_grp"])
         first = int((run.stored_config() or {}).get("first_seed", 0))  # no config: seeds from 0
         seeds = [seed_record(episodes, grp[:, s], optimum) for s in range(grp.shape[1])]
-        out.append({"folder": str(folder), "run": name, "agent": row["agent"], "map": row["map"],
+        out.append({"folder": str(folder), "run": name, "agent": row["agent"], "method": row.get("method"), "map": row["map"],
                     "noise": float(row["noise"]), "optimum": optimum, "episodes": int(row["episodes"]),
                     "seeds": seeds, "seed_ids": list(range(first, first + grp.shape[1])),
                     "snapshot_episodes": episodes.tolist(), "shares": (grp / optimum).round(4).tolist()})  # fmt: skip
@@ -120,6 +120,44 @@ def table(records: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _median_range(values: list[float], fmt: str) -> str:
+    if not values:
+        return "-"
+    return f"{fmt.format(np.median(values))} ({fmt.format(min(values))}-{fmt.format(max(values))})"
+
+
+def _median_of(seeds: list[dict], key: str) -> str:
+    return f"{np.median([s[key] for s in seeds]):.2f}" if seeds else "-"
+
+
+def map_summary(records: list[dict]) -> str:
+    """A markdown table, one line per map and noise, over the seeds of the ESR runs
+    (method eidp or eprp): how many pass 0.5 of the optimum, when (median and range), how
+    many of those have their best in the last tenth, the share of later snapshots under
+    0.25 (median and range, over the seeds with a later snapshot), and the passing seeds' median
+    last-tenth mean and best (all as shares of the optimum); "-" where no seed passes."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in records:
+        if r.get("method") in ("eidp", "eprp"):
+            groups.setdefault((r["map"], r["noise"]), []).extend(r["seeds"])
+    lines = [
+        "| map (noise) | ESR seeds | seeds that pass 0.5 | first pass: median (range) | of those, best in the "
+        "last tenth | after the pass, share under 0.25: median (range) | their last-tenth mean: median | their best: median |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for (map_name, noise), seeds in sorted(groups.items()):
+        passed = [s for s in seeds if s["first_half_episode"] is not None]
+        fall_back = [s["after_half_below_quarter"] for s in passed]
+        lines.append(
+            f"| {map_name} ({noise:g}) | {len(seeds)} | {len(passed)} | "
+            f"{_median_range([s['first_half_episode'] for s in passed], '{:,.0f}')} | "
+            f"{sum(s['best_in_last_tenth'] for s in passed)} of {len(passed)} | "
+            f"{_median_range([f for f in fall_back if f is not None], '{:.2f}')} | "
+            f"{_median_of(passed, 'last_tenth_mean_share')} | {_median_of(passed, 'best_share')} |"
+        )
+    return "\n".join(lines)
+
+
 @command
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(allow_abbrev=False, prog="python -m experiments.esr_diagnosis", description=__doc__,
@@ -139,6 +177,9 @@ def main(argv=None) -> int:
     agents = None if args.agents is None else [a.strip() for a in args.agents.split(",")]
     records = [r for folder in args.folders for r in diagnose(folder, agents)]
     print(table(records))
+    if any(r.get("method") in ("eidp", "eprp") for r in records):
+        print()
+        print(map_summary(records))
     if args.json is not None:
         atomic_write_json(args.json, records)
     if args.figure is not None:

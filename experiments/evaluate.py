@@ -10,6 +10,7 @@ pseudo-state counts of its call files), ``score_snapshots``, ``describe_best`` a
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import time
 
@@ -88,26 +89,51 @@ def read_curves(run, folder) -> tuple[dict, np.ndarray, tuple[int, int]]:
     return curves, pseudo_count, (useful, computed)
 
 
+def snapshot_leaves(folder, snapshots: list[int], average: int = 1):
+    """Per snapshot call ``i`` of ``snapshots`` (in order): ``(i, leaves)``, the stored
+    parameter leaves [S, ...] of that call, or with ``average`` > 1 their mean over it and
+    the ``average - 1`` snapshots before it (fewer at the start; ``RunConfig.snapshot_average``),
+    each seed's own, accumulated in float64."""
+    window = collections.deque(maxlen=average)
+    for i in snapshots:
+        window.append(folder.read_call(i).params)
+        if average == 1:
+            yield i, window[-1]
+            continue
+        mean = lambda n: np.mean([np.asarray(w[n], np.float64) for w in window], 0)
+        yield i, [mean(n).astype(np.asarray(leaf).dtype) for n, leaf in enumerate(window[-1])]
+
+
 def score_snapshots(
-    run, folder, template, healthy, engine, key, progress=None
+    run, folder, template, healthy, engine, key, progress=None, average: int = 1
 ) -> tuple[list[Score], jax.Array]:
-    """Every snapshot of every healthy seed, evaluated from the original start states;
-    and the key after the statistical evaluations' draws."""
+    """Every snapshot of every healthy seed (its parameters, or their mean over ``average``
+    snapshots: ``snapshot_leaves``), evaluated from the original start states; and the key
+    after the statistical evaluations' draws."""
     env, params = run.env, run.env_params
     orig = jnp.asarray(run.original_pos)
     plan = run.plan()
     snapshots = [i for i, call in enumerate(plan) if call.snapshot]
     scores = []
-    for n, i in enumerate(snapshots):
+    for n, (i, leaves) in enumerate(snapshot_leaves(folder, snapshots, average)):
         if progress is not None and n and n % max(1, len(snapshots) // 10) == 0:
             progress(f"final evaluation: snapshot {n + 1} of {len(snapshots)}")
-        leaves = folder.read_call(i).params
         for s in healthy:
             policy = stored_policy(template, leaves, s)
             key, sub = jax.random.split(key)
             grp, ret, var = _values(env, params, policy, orig, jnp.zeros_like(orig), engine, sub)
             scores.append(Score(i, s, plan[i].end, grp.mean(), ret.mean(), var.mean(), policy))
     return scores, key
+
+
+def snapshot_curve(scores: list[Score], seeds: int) -> tuple[list[int], np.ndarray]:
+    """The snapshots' episodes and their initial GRP [snapshots, seeds] (NaN for a seed not
+    scored: diverged)."""
+    episodes = sorted({r.episode for r in scores})
+    grp = np.full((len(episodes), seeds), np.nan)
+    for r in scores:
+        grp[episodes.index(r.episode), r.seed] = r.grp
+    return episodes, grp
 
 
 def best_snapshot(scores: list[Score], prop: str, engine: str) -> list[Score]:
@@ -154,9 +180,11 @@ def _tenths(progress, what: str, every_s: float = 60.0):
 
 
 def results_row(agent, map_name, cfg, best: Score, g_grp, g_ret, optimal_initial, engine, n_tied, diverged_seeds, work) -> dict:  # fmt: skip
-    """The results table's row of a run."""
+    """The results table's row of a run (``snapshot_average`` only where it is above 1, so
+    that the tables of the thesis's protocol keep their columns)."""
     stage = cfg.stage
-    return {
+    averaged = {"snapshot_average": cfg.snapshot_average} if cfg.snapshot_average > 1 else {}
+    return averaged | {
         "agent": agent,
         "map": map_name,
         "noise": cfg.noise,
@@ -200,7 +228,10 @@ def final_evaluation(
         raise ValueError(f"every seed of {folder.slug} diverged: no snapshot to evaluate")
     template = seed_policy(run.learner, all_seeds.learner, 0)
     curves, pseudo_count, (useful, computed) = read_curves(run, folder)
-    scores, key = score_snapshots(run, folder, template, healthy, engine, jax.random.key(1), progress)
+    average = cfg.snapshot_average
+    scores, key = score_snapshots(
+        run, folder, template, healthy, engine, jax.random.key(1), progress, average
+    )
     tied = best_snapshot(scores, cfg.stage.prop, engine)
     best, g_grp, g_ret = describe_best(run, tied, engine, key, progress)
     orig = jnp.asarray(run.original_pos)
@@ -220,12 +251,11 @@ def final_evaluation(
     )
     folder.write_policy(best.policy, cfg.first_seed + best.seed, best.episode)
     # the initial-GRP learning curve: the exact GRP from the original start states of every
-    # snapshot, per seed (NaN for a diverged seed)
-    episodes = sorted({r.episode for r in scores})
-    snapshot_grp = np.full((len(episodes), cfg.seeds), np.nan)
-    for r in scores:
-        snapshot_grp[episodes.index(r.episode), r.seed] = r.grp
-    curves["snapshot_episode"], curves["snapshot_initial_grp"] = episodes, snapshot_grp
+    # snapshot, per seed (NaN for a diverged seed); with averaging, each snapshot's own too
+    curves["snapshot_episode"], curves["snapshot_initial_grp"] = snapshot_curve(scores, cfg.seeds)
+    if average > 1:
+        single, _ = score_snapshots(run, folder, template, healthy, engine, key, progress)
+        curves["snapshot_initial_grp_single"] = snapshot_curve(single, cfg.seeds)[1]
     folder.write_curves(curves)
     row = results_row(
         agent, map_name, cfg, best, g_grp, g_ret, optimal_initial, engine, len(tied), diverged_seeds,

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from sweep_helpers import sweep_main
 
-from experiments.esr_diagnosis import main, seed_record
+from experiments.esr_diagnosis import main, map_summary, seed_record
 from experiments.sweep.files import atomic_savez, atomic_write_json
 
 
@@ -71,3 +71,20 @@ def test_agents_pick_runs_and_the_figure_draws_every_seed(tmp_path):
     assert missing.returncode == 2 and "no finished run of the agent types PPO" in missing.stderr
     bad = sweep_main(str(tmp_path / "kept"), "--figure", str(tmp_path / "seeds.jpg"), command=main)
     assert bad.returncode == 2 and "--figure" in bad.stderr and not (tmp_path / "seeds.jpg").exists()
+
+
+def test_the_map_summary_counts_the_esr_seeds_that_pass_half_and_their_medians():
+    episodes = np.arange(1, 11) * 1000
+    record = lambda method, *curves: {
+        "map": "maze", "noise": 0.25, "method": method,
+        "seeds": [seed_record(episodes, np.asarray(c), optimum=1.0) for c in curves],
+    }  # fmt: skip
+    late = np.r_[np.zeros(8), 0.5, 0.9]  # passes at 9k, best last, none under 0.25 after
+    lost = np.r_[np.zeros(2), 0.6, 0.1, 0.1, 0.1, 0.7, 0.2, 0.2, 0.2]  # passes at 3k, 6 of 7 under
+    summary = map_summary([record("eidp", late, np.zeros(10)), record("eprp", lost), record(None, late)])
+    row = summary.splitlines()[2]  # the DQN record (method None) is not an ESR seed
+    assert row.startswith("| maze (0.25) | 3 | 2 | 6,000 (3,000-9,000) | 1 of 2 |"), row
+    assert f"| {np.median([0.0, 6 / 7]):.2f} (0.00-0.86) |" in row
+    assert row.endswith(f"| {np.mean([0.9, 0.2]):.2f} | {np.mean([0.9, 0.7]):.2f} |"), row
+    nobody = map_summary([record("eidp", np.zeros(10))]).splitlines()[2]
+    assert nobody == "| maze (0.25) | 1 | 0 | - | 0 of 0 | - | - | - |"

@@ -58,6 +58,7 @@ RUN_FIELDS = {
     "dqn": Instance(DQNConfig),
     "ppo": Instance(PPOConfig),
     "snapshot_every": Number(1, MAX_EPISODES, whole=True),
+    "snapshot_average": Number(1, 1000, whole=True),
     "collision": Choice(COLLISION_RULES),
     "penalize_standing_still": Flag(),
     "on_divergence": Choice(DIVERGENCE_ACTIONS),
@@ -75,7 +76,17 @@ def replay_mode(learner: str, stage: StageConfig) -> str | None:
 class RunConfig:
     """A whole run: task, budget, seeds, the learner and its hyperparameters, the stage
     method. ``dqn.replay`` follows from ``learner`` and the method unless set; a setting
-    that contradicts them is refused."""
+    that contradicts them is refused.
+
+    ``snapshot_average`` (the project's option; 1, the thesis's protocol, by default): the
+    final evaluation scores, at each snapshot, the policy of the mean of the network
+    parameters stored at it and the ``snapshot_average - 1`` snapshots before it (fewer at
+    the start), each seed's own: Polyak-Ruppert averaging of the iterates (Polyak and
+    Juditsky 1992; SWA, Izmailov et al. 2018), which training does not see. On
+    hansen-bigger the greedy policy of one snapshot to the next, 1,000 episodes apart, moved
+    by up to 0.7 of the optimum's initial GRP (docs/esr-plus.md); the mean of nearby
+    iterates damps that noise of the last updates. Each snapshot's own policy is scored too
+    (the curves' ``snapshot_initial_grp_single``), so one run gives both protocols."""
 
     map: str = "maze"
     noise: float = 0.25
@@ -89,6 +100,7 @@ class RunConfig:
     dqn: DQNConfig = DQNConfig()
     ppo: PPOConfig = PPOConfig()
     snapshot_every: int = 1_000
+    snapshot_average: int = 1  # the final evaluation's policies: see the class docstring
     collision: str = "first-hit"  # racetrackgym's rule, or "any-wall" (the thesis's written one)
     penalize_standing_still: bool = False  # racetrackgym's -pss reward option (EnvParams)
     on_divergence: str = "stop"  # a seed's non-finite parameters stop the run, or "mark" it

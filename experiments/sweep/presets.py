@@ -24,6 +24,7 @@ RUN_KEYS = {
     "seeds",
     "first_seed",
     "snapshot_every",
+    "snapshot_average",
     "random_start",
     "max_steps",
     "collision",
