@@ -57,7 +57,8 @@ def _changed_keys(committed_run: str, preset: str) -> dict[str, set[str]]:
 
 def test_the_screening_changes_only_its_named_options_against_the_committed_run():
     """Issue 34's screenings compare against thesis-g-best's committed EIDP-G random regions2
-    on hansen-bigger and EPRP-G random max on maze, seed for seed: each agent type differs
+    on hansen-bigger, EPRP-G random max on maze and EIDP-G random max on river-deadend, seed
+    for seed: each agent type differs
     from it in its options only."""
     assert _changed_keys("EIDP-G_random_regions2__hansen-bigger__0.25", "screen-esr-plus") == {
         "EIDP-G frontier regions2": {"stage.strategy"},
@@ -80,6 +81,10 @@ def test_the_screening_changes_only_its_named_options_against_the_committed_run(
         "EPRP-G random max double": {"dqn.double", "snapshot_average"},
         "EPRP-G random max layer norm": {"dqn.layer_norm", "snapshot_average"},
         "EPRP-G random max": {"snapshot_average"},  # its training the committed run's
+    }
+    assert _changed_keys("EIDP-G_random_max__river-deadend__0.5", "screen-esr-plus-river") == {
+        "EIDP-G random max joint": {"stage.eidp_share", "snapshot_average"},
+        "EIDP-G random max joint lr falling": {"stage.eidp_share", "dqn.lr_end", "snapshot_average"},
     }
 
 
