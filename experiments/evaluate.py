@@ -253,8 +253,9 @@ def final_evaluation(
     # the initial-GRP learning curve: the exact GRP from the original start states of every
     # snapshot, per seed (NaN for a diverged seed); with averaging, each snapshot's own too
     curves["snapshot_episode"], curves["snapshot_initial_grp"] = snapshot_curve(scores, cfg.seeds)
-    if average > 1:
-        single, _ = score_snapshots(run, folder, template, healthy, engine, key, progress)
+    if average > 1:  # its own draws: the averaged scores' key went to describe_best
+        own = None if progress is None else (lambda line: progress(f"{line} (each snapshot's own)"))
+        single, _ = score_snapshots(run, folder, template, healthy, engine, jax.random.key(2), own)
         curves["snapshot_initial_grp_single"] = snapshot_curve(single, cfg.seeds)[1]
     folder.write_curves(curves)
     row = results_row(
