@@ -55,7 +55,8 @@ def diagnose(folder: Path, agents: list[str] | None = None) -> list[dict]:
     """One record per finished run of ``folder`` (of the agent types ``agents``, default
     all) that keeps its curves: agent, map, noise, optimum, each seed's ``seed_record``,
     the seeds' numbers and its snapshots' shares of the optimum (``shares`` [T, S] at
-    ``snapshot_episodes``)."""
+    ``snapshot_episodes``); a run with ``snapshot_average`` k > 1 gives two, each
+    snapshot's own (``snapshot_average`` 1) and the averaged ones (k)."""
     sweep = SweepFolder(folder)
     out = []
     for name in sweep.finished():
@@ -66,24 +67,36 @@ def diagnose(folder: Path, agents: list[str] | None = None) -> list[dict]:
             continue
         if agents is not None and row["agent"] not in agents:
             continue
-        episodes, grp = np.asarray(curves["snapshot_episode"]), np.asarray(curves["snapshot_initial_grp"])
+        episodes = np.asarray(curves["snapshot_episode"])
         first = int((run.stored_config() or {}).get("first_seed", 0))  # no config: seeds from 0
-        seeds = [seed_record(episodes, grp[:, s], optimum) for s in range(grp.shape[1])]
-        out.append({"folder": str(folder), "run": name, "agent": row["agent"], "method": row.get("method"), "map": row["map"],
-                    "noise": float(row["noise"]), "optimum": optimum, "episodes": int(row["episodes"]),
-                    "seeds": seeds, "seed_ids": list(range(first, first + grp.shape[1])),
-                    "snapshot_episodes": episodes.tolist(), "shares": (grp / optimum).round(4).tolist()})  # fmt: skip
+        averaged = int(row.get("snapshot_average", 1))
+        # an averaging run's curve is of its averaged snapshots; each one's own is beside it
+        kinds = [("snapshot_initial_grp_single", 1)] if "snapshot_initial_grp_single" in curves else []
+        for key, average in kinds + [("snapshot_initial_grp", averaged)]:
+            grp = np.asarray(curves[key])
+            seeds = [seed_record(episodes, grp[:, s], optimum) for s in range(grp.shape[1])]
+            out.append({"folder": str(folder), "run": name, "agent": row["agent"], "method": row.get("method"),
+                        "map": row["map"], "noise": float(row["noise"]), "optimum": optimum,
+                        "episodes": int(row["episodes"]), "snapshot_average": average, "seeds": seeds,
+                        "seed_ids": list(range(first, first + grp.shape[1])),
+                        "snapshot_episodes": episodes.tolist(), "shares": (grp / optimum).round(4).tolist()})  # fmt: skip
     if not out:
         which = "" if agents is None else f" of the agent types {', '.join(agents)}"
         raise SweepError(f"{folder} holds no finished run{which} with its curves and optimum")
     return out
 
 
+def label(record: dict) -> str:
+    """The record's agent type and folder, and its window where its snapshots are averaged."""
+    k = record.get("snapshot_average", 1)
+    return f"{record['agent']}{f', averaged over {k}' if k > 1 else ''} ({Path(record['folder']).name})"
+
+
 def figure(records: list[dict]):
     """Every seed's snapshots per run (``figures.every_seed``), in the records' order."""
     runs = [
         figures.SeedCurves(
-            f"{r['agent']} ({Path(r['folder']).name})",
+            label(r),
             np.asarray(r["snapshot_episodes"]),
             np.asarray(r["shares"]),
             tuple(r["seed_ids"]),
@@ -110,7 +123,7 @@ def table(records: list[dict]) -> str:
     for r in sorted(records, key=lambda r: (r["map"], r["noise"], r["agent"])):
         s = r["seeds"]
         lines.append(
-            f"| {r['map']} | {r['noise']:g} | {r['agent']} ({Path(r['folder']).name}) | "
+            f"| {r['map']} | {r['noise']:g} | {label(r)} | "
             f"{_cell([x['best_share'] for x in s], '{:.2f}')} | "
             f"{_cell([x['first_half_episode'] for x in s], '{:,}')} | "
             f"{_cell(['yes' if x['best_in_last_tenth'] else 'no' for x in s], '{}')} | "
@@ -132,13 +145,13 @@ def _median_of(seeds: list[dict], key: str) -> str:
 
 def map_summary(records: list[dict]) -> str:
     """A markdown table, one line per map and noise, over the seeds of the ESR runs
-    (method eidp or eprp): how many pass 0.5 of the optimum, when (median and range), how
+    (method eidp or eprp; each snapshot's own scores, the thesis's protocol): how many pass 0.5 of the optimum, when (median and range), how
     many of those have their best in the last tenth, the share of later snapshots under
     0.25 (median and range, over the seeds with a later snapshot), and the passing seeds' median
     last-tenth mean and best (all as shares of the optimum); "-" where no seed passes."""
     groups: dict[tuple, list[dict]] = {}
     for r in records:
-        if r.get("method") in ("eidp", "eprp"):
+        if r.get("method") in ("eidp", "eprp") and r.get("snapshot_average", 1) == 1:
             groups.setdefault((r["map"], r["noise"]), []).extend(r["seeds"])
     lines = [
         "| map (noise) | ESR seeds | seeds that pass 0.5 | first pass: median (range) | of those, best in the "

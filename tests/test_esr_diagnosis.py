@@ -88,3 +88,23 @@ def test_the_map_summary_counts_the_esr_seeds_that_pass_half_and_their_medians()
     assert row.endswith(f"| {np.mean([0.9, 0.2]):.2f} | {np.mean([0.9, 0.7]):.2f} |"), row
     nobody = map_summary([record("eidp", np.zeros(10))]).splitlines()[2]
     assert nobody == "| maze (0.25) | 1 | 0 | - | 0 of 0 | - | - | - |"
+
+
+def test_an_averaging_run_gives_each_snapshots_own_record_and_the_averaged_one(tmp_path):
+    run = tmp_path / "kept" / "EIDP__maze__0.25"
+    run.mkdir(parents=True)
+    row = {"agent": "EIDP", "method": "eidp", "map": "maze", "noise": 0.25, "episodes": 2000,
+           "optimal_initial_grp": 0.5, "snapshot_average": 3}  # fmt: skip
+    atomic_write_json(run / "summary.json", {"row": row, "best_by_seed": {}})
+    own, averaged = np.array([[0.1], [0.3]]), np.array([[0.1], [0.4]])
+    atomic_savez(run / "curves.npz", snapshot_episode=np.array([1000, 2000]), snapshot_initial_grp=averaged,
+                 snapshot_initial_grp_single=own)  # fmt: skip
+    out = tmp_path / "causes.json"
+    result = sweep_main(str(tmp_path / "kept"), "--json", str(out), command=main)
+    assert result.returncode == 0, result.stderr
+    single, mean = json.loads(out.read_text())
+    assert (single["snapshot_average"], mean["snapshot_average"]) == (1, 3)
+    assert single["shares"] == [[0.2], [0.6]] and mean["shares"] == [[0.2], [0.8]]
+    assert "| maze | 0.25 | EIDP, averaged over 3 (kept) | 0.80 |" in result.stdout
+    assert "| maze | 0.25 | EIDP (kept) | 0.60 |" in result.stdout
+    assert "| maze (0.25) | 1 | 1 |" in result.stdout  # the summary counts the seed once, its own scores
