@@ -39,6 +39,17 @@ def test_formulas():
     np.testing.assert_allclose(floored, [*(0.8 * w / w.sum()), 0.2, 0.0], rtol=1e-6)
     alone = eidp_probs(e, beta, jnp.zeros(2), jnp.zeros(2, bool), 0.3, 0.2, share="joint-floor", psi_max=0.8)
     np.testing.assert_allclose(alone, [*(w / w.sum()), 0.0, 0.0], rtol=1e-6)
+    # joint-to-psi: the joint share weighted by 1 - mean E(J_O) (here 0.5), the text's by it
+    mixed = eidp_probs(e, beta, jnp.array([0.2, 0.9]), valid, 0.3, 0.2, share="joint-to-psi")
+    np.testing.assert_allclose(mixed, 0.5 * joint + 0.5 * pp, rtol=1e-6)
+    np.testing.assert_allclose(mixed.sum(), 1.0, rtol=1e-6)
+    unsolved, solved = jnp.zeros(3), jnp.ones(3)  # E(J_O) 0: the joint share; 1: the text's
+    for e_o, share in ((unsolved, "joint"), (solved, "psi")):
+        np.testing.assert_allclose(
+            eidp_probs(e_o, beta, jnp.array([0.2, 0.9]), valid, 0.3, 0.2, share="joint-to-psi"),
+            eidp_probs(e_o, beta, jnp.array([0.2, 0.9]), valid, 0.3, 0.2, share=share),
+            rtol=1e-6,
+        )
     # no pseudo states yet: everything on the originals
     np.testing.assert_allclose(
         eidp_probs(e, beta, jnp.zeros(2), jnp.zeros(2, bool), 0.3, 0.2)[:3], w / w.sum(), rtol=1e-6

@@ -67,6 +67,7 @@ def test_the_screening_changes_only_its_named_options_against_the_committed_run(
         "EIDP-G random regions2 joint floor": {"stage.eidp_share"},
         "EIDP-G random regions2 layer norm": {"dqn.layer_norm"},
         "EIDP-G random regions2 joint double": {"stage.eidp_share", "dqn.double"},
+        "EIDP-G random regions2 joint to psi": {"stage.eidp_share"},
     }
     assert _changed_keys("EIDP-G_random_regions2_joint__hansen-bigger__0.25", "screen-esr-plus-long") == {
         "EIDP-G random regions2 joint": {"episodes"},
@@ -85,6 +86,7 @@ def test_the_screening_changes_only_its_named_options_against_the_committed_run(
     assert _changed_keys("EIDP-G_random_max__river-deadend__0.5", "screen-esr-plus-river") == {
         "EIDP-G random max joint": {"stage.eidp_share", "snapshot_average"},
         "EIDP-G random max joint lr falling": {"stage.eidp_share", "dqn.lr_end", "snapshot_average"},
+        "EIDP-G random max joint to psi": {"stage.eidp_share", "snapshot_average"},
     }
 
 

@@ -21,7 +21,7 @@ METHODS = ("none", "eid", "epr", "eidp", "eprp")
 PROPERTIES = ("grp", "return")
 ENGINES = ("smc", "exact")
 MAX_EPISODES = 10**8  # the most episodes a stage schedule may name (the thesis's runs: 4 x 10^5)
-EIDP_SHARES = ("psi", "joint", "joint-floor")
+EIDP_SHARES = ("psi", "joint", "joint-floor", "joint-to-psi")
 CANDIDATE_SETS = ("set", "multiset")
 
 
@@ -59,6 +59,13 @@ class StageConfig:
     pseudo states (four times the text's 0.2 while E(J_O) is 0) and 0.2 the start line.
     Screened there (3 seeds), it did not help: 0.68 / 0.82 / 0.78 of the optimum against
     joint's 0.81 / 0.83 / 0.83, half of it reached later (docs/esr-plus.md).
+    ``joint-to-psi`` (the project's option) mixes the two readings by how well the start
+    line does: (1 - w) joint + w psi, w = mean E(J_O) in [0, 1]. While the start line is
+    unsolved (E(J_O) near 0) it is the joint share, whose discovery was earliest on
+    hansen-bigger; once it is solved, the text's share, which gives the start line back
+    1 - psi of the starts. On river-deadend, where the start line is solved within 5,000
+    episodes, the joint share left it about 10% of the starts and lowered every seed's best
+    (0.92-0.93 of the optimum against the text's 0.945-0.951; docs/esr-plus.md).
     ``candidates``: ``set`` (default) holds each visited state once, as Algorithm 7 line 1
     and section 5.2 say ("initialize set of candidates C", "add it to the set"): the
     random strategy's chance to pick a state and the crash strategy's group sizes do not
@@ -192,7 +199,12 @@ def eidp_probs(
     mass on the originals while there are no pseudo states. ``share``: ``psi``: p within
     each group (the pseudo share is psi); ``joint``: p over all regions together, then
     scaled and renormalised; ``joint-floor``: ``joint`` with the originals' total at least
-    ``psi_max`` (see ``StageConfig``)."""
+    ``psi_max``; ``joint-to-psi``: (1 - w) ``joint`` + w ``psi``, w = mean E(J_O) (see
+    ``StageConfig``)."""
+    if share == "joint-to-psi":
+        w = jnp.clip(jnp.mean(e_orig), 0.0, 1.0)
+        mix = lambda s: eidp_probs(e_orig, beta_orig, e_pseudo, valid_pseudo, psi, eps_p, s, psi_max)
+        return (1 - w) * mix("joint") + w * mix("psi")
     share_p = jnp.where(valid_pseudo.any(), psi, 0.0)
     if share in ("joint", "joint-floor"):
         beta = jnp.concatenate([beta_orig, jnp.ones_like(e_pseudo)])
