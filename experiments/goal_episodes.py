@@ -23,7 +23,7 @@ import numpy as np
 from experiments.sweep.errors import SweepError, command
 from experiments.sweep.files import atomic_write_json
 from experiments.sweep.folder import RunFolder
-from experiments.sweep.presets import job_from_record
+from experiments.sweep.presets import job_from_record, run_identity
 from racetrack_jax import GOAL_REACHED, OUTCOME_NAMES, RUNNING, load_track
 
 STRETCHES = 10  # equal stretches of training in the outcome shares: tenths
@@ -80,14 +80,7 @@ def goal_episodes(folder: RunFolder) -> dict:
     n_orig = len(cfg.original_cells(track))
     goal = outcome == GOAL_REACHED
     from_start = goal & (region < n_orig)
-    seeds = range(cfg.first_seed, cfg.first_seed + cfg.seeds)
-    return {
-        "run": folder.slug,
-        "agent": job.agent,
-        "map": cfg.map,
-        "noise": cfg.noise,
-        "episodes": cfg.episodes,
-        "seeds": list(seeds),
+    return run_identity(folder.slug, job) | {
         "goal": [int(g.sum()) for g in goal],
         "goal_from_start": [int(g.sum()) for g in from_start],
         "first_goal": [_first(g) for g in goal],

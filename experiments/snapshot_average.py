@@ -26,7 +26,7 @@ from experiments.evaluate import score_snapshots, snapshot_curve
 from experiments.sweep.errors import SweepError, command
 from experiments.sweep.files import atomic_write_json, check_json_target
 from experiments.sweep.folder import RunFolder
-from experiments.sweep.presets import job_from_record
+from experiments.sweep.presets import job_from_record, run_identity
 
 LAST = 10  # the last snapshots whose mean shows whether a policy stays
 
@@ -68,13 +68,7 @@ def averaged_run(folder: RunFolder, windows: list[int]) -> dict:
         scores, _ = score_snapshots(run, folder, template, healthy, "exact", jax.random.key(1), average=k)
         episodes, grp = snapshot_curve(scores, cfg.seeds)
         records.append(window_record(episodes, grp, optimum, k))
-    return {
-        "run": folder.slug,
-        "agent": job.agent,
-        "map": cfg.map,
-        "noise": cfg.noise,
-        "episodes": cfg.episodes,
-        "seeds": list(range(cfg.first_seed, cfg.first_seed + cfg.seeds)),
+    return run_identity(folder.slug, job) | {
         "optimum": optimum,
         "snapshot_episodes": episodes,
         "windows": records,

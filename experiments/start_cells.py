@@ -22,7 +22,7 @@ import dsmc
 from experiments.sweep.errors import SweepError, command
 from experiments.sweep.files import atomic_write_json, check_json_target
 from experiments.sweep.folder import SweepFolder
-from experiments.sweep.presets import job_from_record
+from experiments.sweep.presets import job_from_record, run_identity
 from racetrack_jax import Racetrack, load_track
 
 
@@ -47,11 +47,8 @@ def start_cell_values(folder: SweepFolder, map_name: str | None = None) -> list[
             optima[job.map, params] = np.asarray(optimum.grp_at(cells, np.zeros_like(cells)), float)
         row = run.summary()["row"]
         rows.append(
-            {
-                "run": slug,
-                "agent": job.agent,
-                "map": job.map,
-                "noise": job.config.noise,
+            run_identity(slug, job)
+            | {
                 "start_cells": cells.tolist(),
                 "grp": grp.round(6).tolist(),
                 "mean": float(grp.mean()),

@@ -337,3 +337,18 @@ def job_from_record(record: dict) -> Job:
         return Job(agent=record["agent"], map=config.map, config=config)
     except (KeyError, TypeError, ValueError) as err:
         raise SweepError(f"the run's config.json is no configuration this version reads: {err}") from err
+
+
+def run_identity(slug: str, job: Job) -> dict:
+    """The head of a tool's record of one kept run: its folder's name, agent, map, noise,
+    episodes and seeds, so that every tool names a run alike."""
+    cfg = job.config
+    seeds = list(range(cfg.first_seed, cfg.first_seed + cfg.seeds))
+    return {
+        "run": slug,
+        "agent": job.agent,
+        "map": cfg.map,
+        "noise": cfg.noise,
+        "episodes": cfg.episodes,
+        "seeds": seeds,
+    }
