@@ -68,7 +68,13 @@ class DQNConfig:
     ``lr``, the thesis's). Adam's step is linear in its rate, so the update is Adam's at
     ``lr`` scaled by the rate's fall: on hansen-bigger every screened type, once it found
     the goal, plateaued at about 0.8 of the optimum with snapshots 1,000 episodes apart
-    moving by up to 0.7 of it (docs/esr-plus.md), the noise a falling rate damps."""
+    moving by up to 0.7 of it (docs/esr-plus.md), the noise a falling rate damps.
+    ``advantage_learning``: alpha of the advantage learning operator (Bellemare et al. 2016,
+    "Increasing the action gap"), y - alpha (max_b Q_target(s, b) - Q_target(s, a)): it
+    widens the gap between the best action's value and the others', so that errors of the
+    approximation change the greedy action less; on hansen-bigger the best policies lose
+    where another action gains about 1 unit of return and the network's values are 2-3
+    off (``experiments.policy_regret``, docs/esr-plus.md). 0 (the default) is Q-learning."""
 
     lr: float = 8e-4
     batch_size: int = 512
@@ -91,6 +97,7 @@ class DQNConfig:
     layer_norm: bool = False
     n_step: int = 1
     lr_end: float | None = None
+    advantage_learning: float = 0.0
 
     def __post_init__(self):
         check_fields(self, DQN_FIELDS)
@@ -124,6 +131,7 @@ DQN_FIELDS = {
     "layer_norm": Flag(),
     "n_step": Number(1, 100, whole=True),
     "lr_end": Number(0.0, 1e12, optional=True),
+    "advantage_learning": Number(0.0, 0.99),  # below 1: Bellemare et al.'s condition
 }
 
 
@@ -148,12 +156,14 @@ def replay_capacity(config: DQNConfig, episodes: int, max_steps: int) -> int:
 
 
 def td_loss(
-    apply_fn, params, target_params, obs, action, reward, next_obs, terminal, weight, gamma, double=False
-):
+    apply_fn, params, target_params, obs, action, reward, next_obs, terminal, weight, gamma, double=False,
+    advantage=0.0,
+):  # fmt: skip
     """The weighted squared TD error of Algorithm 2 line 11 / Algorithm 3 line 13 and the
     TD errors: y = r + gamma max_a' Q_target(s', a') (y = r when terminal); with ``double``,
-    y = r + gamma Q_target(s', argmax_a' Q_params(s', a')). ``gamma`` may be one discount
-    per row (n-step targets: gamma^m)."""
+    y = r + gamma Q_target(s', argmax_a' Q_params(s', a')); ``advantage`` (alpha, a Python
+    float) subtracts alpha (max_b Q_target(s, b) - Q_target(s, a)). ``gamma`` may be one
+    discount per row (n-step targets: gamma^m)."""
     next_q = apply_fn(target_params, next_obs)
     if double:
         choice = jnp.argmax(apply_fn(params, next_obs), -1)
@@ -161,6 +171,9 @@ def td_loss(
     else:
         bootstrap = next_q.max(-1)
     target = reward + gamma * jnp.where(terminal, 0.0, bootstrap)
+    if advantage:  # static: at 0 the thesis's program is unchanged
+        here = apply_fn(target_params, obs)
+        target = target - advantage * (here.max(-1) - jnp.take_along_axis(here, action[:, None], -1)[:, 0])
     q_sa = jnp.take_along_axis(apply_fn(params, obs), action[:, None], -1)[:, 0]
     td = jax.lax.stop_gradient(target) - q_sa
     return jnp.mean(weight * td**2), (td, q_sa)
@@ -280,7 +293,7 @@ class DQN:
         weight = jnp.ones_like(reward)
         _, (td, _) = td_loss(
             self.q_values, state.target_params, state.params, obs, action, reward, next_obs, terminal,
-            weight, cfg.gamma, cfg.double,
+            weight, cfg.gamma, cfg.double, cfg.advantage_learning,
         )  # fmt: skip
         return (jnp.abs(td) + cfg.per_eps) ** cfg.per_alpha
 
@@ -316,7 +329,14 @@ class DQN:
             item = jax.tree.map(lambda x: x[:, 0], run)
             batch, discount = self._n_step_batch(run, written)
         loss_fn = lambda params: td_loss(
-            self.q_values, params, state.target_params, *batch, weight, discount, cfg.double
+            self.q_values,
+            params,
+            state.target_params,
+            *batch,
+            weight,
+            discount,
+            cfg.double,
+            cfg.advantage_learning,
         )
         (loss, (td, q_sa)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
         updates, opt_state = self.optimizer.update(grads, state.opt_state, state.params)

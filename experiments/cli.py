@@ -28,6 +28,10 @@ COMMANDS = {
         "a finished run's snapshots scored with their parameters averaged over nearby ones",
     ),
     "ceilings": ("experiments.ceilings", "the return-optimal policy's GRP beside the maximum, per setting"),
+    "policy-regret": (
+        "experiments.policy_regret",
+        "where a run's best policy loses against the return-optimal one, state by state",
+    ),
     "ppo-diagnosis": (
         "experiments.ppo_diagnosis",
         "a PPO run's greedy against sampled policy, critic against bounds",

@@ -1,5 +1,5 @@
 """The project's learner options beside the thesis's DQN and PPO (issue 34): double
-Q-learning, layer normalisation, n-step targets, normalised advantages."""
+Q-learning, layer normalisation, n-step targets, advantage learning, normalised advantages."""
 
 import jax
 import jax.numpy as jnp
@@ -124,15 +124,22 @@ def test_one_step_target_is_the_n_step_target_with_n_equal_to_one(env):
 
 
 @pytest.mark.slow
-def test_dqn_with_n_step_targets_learns(env):
-    """DQN with 3-step targets learns to reach the goal from random restarts on barto-small,
-    as the one-step DQN does (test_agents' DQN test asserts 0.8 there)."""
+@pytest.mark.parametrize(
+    ("option", "floor"),
+    [({"n_step": 3}, 0.8), ({"advantage_learning": 0.9}, 0.7)],
+    ids=["n-step 3", "advantage learning 0.9"],
+)
+def test_dqn_with_a_target_option_learns(env, option, floor):
+    """DQN with 3-step targets, or with advantage learning (alpha 0.9), learns to reach the
+    goal from random restarts on barto-small, as the one-step Q-learning does: at this config
+    its seeds 0-3 reach 0.77-0.96 (measured; test_agents' DQN test asserts 0.8 at its own),
+    an agent that learns nothing about 0."""
     config = RunConfig(
         map="barto-small", noise=NOISE, random_start=True, episodes=2000, seeds=2, snapshot_every=100,
-        stage=StageConfig(L=100, W=0, U=100), dqn=DQNConfig(eps_decay=0.995, n_step=3),
+        stage=StageConfig(L=100, W=0, U=100), dqn=DQNConfig(eps_decay=0.995, **option),
     )  # fmt: skip
     curves, carry, _ = start_grp_curves(config, jax.random.key(0))
-    assert curves.max(1).min() >= 0.8, curves.max(1)
+    assert curves.max(1).min() >= floor, curves.max(1)
     assert (np.asarray(carry.learner.updates) > 0).all()
 
 
@@ -151,6 +158,26 @@ def test_double_q_target_values_the_online_choice_with_the_target_network():
     for double, bootstrap in ((False, 9.0), (True, 3.0)):
         _, (td, q_sa) = td_loss(q_table, online, target, *batch, 0.5, double)
         np.testing.assert_allclose(td, 1.0 + 0.5 * bootstrap - 0.0)
+
+
+def test_advantage_learning_lowers_the_target_by_alpha_times_the_actions_gap():
+    """y - alpha (max_b Q_target(s, b) - Q_target(s, a)) (Bellemare et al. 2016): the
+    taken action's target falls by its gap below the best at s, the best action's not."""
+    q_table = lambda params, obs: params[obs]
+    online = jnp.zeros((2, 3))
+    target = jnp.array([[2.0, 0.5, 1.0], [9.0, 3.0, 4.0]])  # at s = 0 action 1 is 1.5 below the best
+    for action, gap in ((1, 1.5), (0, 0.0)):
+        batch = (
+            jnp.array([0]),
+            jnp.array([action]),
+            jnp.array([1.0]),
+            jnp.array([1]),
+            jnp.array([False]),
+            jnp.ones(1),
+        )
+        for alpha in (0.0, 0.9):
+            _, (td, _) = td_loss(q_table, online, target, *batch, 0.5, False, alpha)
+            np.testing.assert_allclose(td, 1.0 + 0.5 * 9.0 - alpha * gap, rtol=1e-6)
 
 
 def test_layer_norm_makes_the_initial_network_blind_to_the_inputs_scale(env):
