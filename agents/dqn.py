@@ -74,7 +74,9 @@ class DQNConfig:
     widens the gap between the best action's value and the others', so that errors of the
     approximation change the greedy action less; on hansen-bigger the best policies lose
     where another action gains about 1 unit of return and the network's values are 2-3
-    off (``experiments.policy_regret``, docs/esr-plus.md). 0 (the default) is Q-learning."""
+    off (``experiments.policy_regret``, docs/esr-plus.md). Its fixed point leaves the best
+    action's value and puts another's 1 / (1 - alpha) times its gap below it (alpha 0.9: ten
+    times), so max |Q| exceeds the returns' bound by design. 0 (the default) is Q-learning."""
 
     lr: float = 8e-4
     batch_size: int = 512
