@@ -133,7 +133,9 @@ def test_dqn_with_a_target_option_learns(env, option, floor):
     """DQN with 3-step targets, or with advantage learning (alpha 0.9), learns to reach the
     goal from random restarts on barto-small, as the one-step Q-learning does: at this config
     its seeds 0-3 reach 0.77-0.96 (measured; test_agents' DQN test asserts 0.8 at its own),
-    an agent that learns nothing about 0."""
+    an agent that learns nothing about 0. Advantage learning's seed 2 is such an agent here
+    (0.95 / 0.75 / 0.00 / 0.71 for seeds 0-3, results/diagnostics/advantage-learning-barto-small.md):
+    the test runs seeds 0 and 1, and asserts that the option trains, not that it helps."""
     config = RunConfig(
         map="barto-small", noise=NOISE, random_start=True, episodes=2000, seeds=2, snapshot_every=100,
         stage=StageConfig(L=100, W=0, U=100), dqn=DQNConfig(eps_decay=0.995, **option),
