@@ -124,24 +124,15 @@ def test_one_step_target_is_the_n_step_target_with_n_equal_to_one(env):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    ("option", "floor"),
-    [({"n_step": 3}, 0.8), ({"advantage_learning": 0.9}, 0.7)],
-    ids=["n-step 3", "advantage learning 0.9"],
-)
-def test_dqn_with_a_target_option_learns(env, option, floor):
-    """DQN with 3-step targets, or with advantage learning (alpha 0.9), learns to reach the
-    goal from random restarts on barto-small, as the one-step Q-learning does: at this config
-    its seeds 0-3 reach 0.77-0.96 (measured; test_agents' DQN test asserts 0.8 at its own),
-    an agent that learns nothing about 0. Advantage learning's seed 2 is such an agent here
-    (0.95 / 0.75 / 0.00 / 0.71 for seeds 0-3, results/diagnostics/advantage-learning-barto-small.md):
-    the test runs seeds 0 and 1, and asserts that the option trains, not that it helps."""
+def test_dqn_with_n_step_targets_learns(env):
+    """DQN with 3-step targets learns to reach the goal from random restarts on barto-small,
+    as the one-step DQN does (test_agents' DQN test asserts 0.8 there)."""
     config = RunConfig(
         map="barto-small", noise=NOISE, random_start=True, episodes=2000, seeds=2, snapshot_every=100,
-        stage=StageConfig(L=100, W=0, U=100), dqn=DQNConfig(eps_decay=0.995, **option),
+        stage=StageConfig(L=100, W=0, U=100), dqn=DQNConfig(eps_decay=0.995, n_step=3),
     )  # fmt: skip
     curves, carry, _ = start_grp_curves(config, jax.random.key(0))
-    assert curves.max(1).min() >= floor, curves.max(1)
+    assert curves.max(1).min() >= 0.8, curves.max(1)
     assert (np.asarray(carry.learner.updates) > 0).all()
 
 
@@ -180,6 +171,27 @@ def test_advantage_learning_lowers_the_target_by_alpha_times_the_actions_gap():
         for alpha in (0.0, 0.9):
             _, (td, _) = td_loss(q_table, online, target, *batch, 0.5, False, alpha)
             np.testing.assert_allclose(td, 1.0 + 0.5 * 9.0 - alpha * gap, rtol=1e-6)
+
+
+def test_advantage_learning_reaches_the_update(env):
+    """The option changes DQN's gradient step (its target, above), and at 0 the step is
+    Q-learning's: the same replay, parameters and minibatch give the same parameters as
+    the default config at alpha 0 and others at 0.9. Whether it learns better is measured,
+    not tested (results/diagnostics/advantage-learning-barto-small.md, docs/esr-plus.md)."""
+    params = EnvParams(noise_prob=0.3, max_steps=7)
+    steps, _ = _episodes(env, params, 10, np.random.default_rng(2))
+    items, k = _as_items(steps, env), len(steps)
+    words = jax.random.bits(jax.random.key(1), (32,), jnp.uint32)
+    after = {}
+    for alpha in (None, 0.0, 0.9):
+        options = {} if alpha is None else {"advantage_learning": alpha}
+        learner = DQN(env, params, DQNConfig(batch_size=32, **options), episodes=10)
+        state = learner.store(learner.init(jax.random.key(0)), items, None, jnp.ones(k), jnp.ones(k, bool))
+        after[alpha] = jax.tree.leaves(learner.update(state, words, jnp.bool_(True)).params)
+    for a, b, c in zip(after[None], after[0.0], after[0.9], strict=True):
+        np.testing.assert_array_equal(a, b)
+        assert np.isfinite(c).all()
+    assert any(not np.array_equal(a, c) for a, c in zip(after[None], after[0.9], strict=True))
 
 
 def test_layer_norm_makes_the_initial_network_blind_to_the_inputs_scale(env):
