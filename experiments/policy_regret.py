@@ -48,12 +48,12 @@ def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
     return float(values[order][np.searchsorted(cum, 0.5)])
 
 
-def own_action_values(space, params, own) -> np.ndarray:
-    """float[S, 9]: the return of each action once, then the policy (``own``: its exact
-    values, a fresh episode), its Q^pi."""
+def return_action_values(space, params, ret) -> np.ndarray:
+    """float[S, 9]: the return of each action once, then the policy whose fresh-episode
+    returns are ``ret`` (its own policy's: Q^pi; the optimum's: Q*)."""
     zeros = jnp.zeros(space.size)
     succ, outcome = jnp.asarray(space.succ), jnp.asarray(space.outcome)
-    return np.asarray(action_values(succ, outcome, (zeros, own.ret, zeros), False, params)[1])
+    return np.asarray(action_values(succ, outcome, (zeros, ret, zeros), False, params)[1])
 
 
 def improvement(env, params, space, q_pi: np.ndarray, actions: np.ndarray) -> dict:
@@ -77,9 +77,7 @@ def q_errors(space, params, best, q, q_pi, actions, visits) -> dict:
     against its own policy's Q^pi, weighted medians over its visits: at its own action;
     and where another action gains more than half a unit of return by Q^pi (the
     ``improvable`` steps), the errors at its own and at that action beside the gain."""
-    zeros = jnp.zeros(space.size)
-    succ, outcome = jnp.asarray(space.succ), jnp.asarray(space.outcome)
-    q_star = np.asarray(action_values(succ, outcome, (zeros, best.ret, zeros), False, params)[1])
+    q_star = return_action_values(space, params, best.ret)
     rows = np.arange(space.size)
     gain = q_pi.max(1) - q_pi[rows, actions]
     seen, improvable = visits > 0, (visits > 0) & (gain > 0.5)
@@ -115,7 +113,7 @@ def run_regret(path: Path, top: int) -> dict:
     weight = np.maximum(loss, 0) * other
     cells = env.track.start_cells
     order = np.argsort(-loss)[:top]
-    q_pi = own_action_values(space, params, dsmc.exact(env, params, policy))
+    q_pi = return_action_values(space, params, dsmc.exact(env, params, policy).ret)
     errors = q_errors(space, params, best, logits, q_pi, acts, visits) if run.config.learner == "dqn" else {}
     return (
         run_identity(path.name, job)

@@ -102,7 +102,7 @@ def test_one_improvement_step_changes_nothing_in_the_optimum_and_mends_a_perturb
     for policy in (best.return_policy, _perturbed(best, 0.2, 0)):
         own = dsmc.exact(env, params, policy)
         actions = np.asarray(policy.actions)
-        q_pi = policy_regret.own_action_values(space, params, own)
+        q_pi = policy_regret.return_action_values(space, params, own.ret)
         np.testing.assert_allclose(
             q_pi[np.arange(space.size), actions], own.ret, atol=1e-3
         )  # Q^pi(s, pi(s)) = V^pi
