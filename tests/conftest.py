@@ -29,6 +29,14 @@ def pytest_xdist_auto_num_workers(config):
     return usable_cores()
 
 
+def pytest_collection_modifyitems(config, items):
+    """The slow tests first (a stable sort: each keeps its place among its kind). xdist hands
+    each worker a contiguous share and steals from a busy worker's tail, never its last two:
+    with the long tests up front the workers end on short ones, not one idle while the
+    other finishes a minute-long test (longest first, the classic rule for balancing)."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
 def pytest_sessionfinish(session, exitstatus):
     if _COMPILATION_CACHE is not None:
         shutil.rmtree(_COMPILATION_CACHE, ignore_errors=True)

@@ -115,13 +115,15 @@ def test_same_seed_gives_identical_records(env):
 @pytest.mark.slow
 def test_a_rolled_chunk_computes_what_the_unrolled_one_does(env, monkeypatch):
     """A chunk longer than agent_loop.UNROLL_MAX_STEPS is a rolled scan (the unrolled program's
-    compile time grows with K): the same records and parameters as unrolled."""
+    compile time grows with K): the same records and parameters as unrolled. The limit is
+    lowered to 2 so that the unrolled program compiles 3 steps, not 17 (49 s in the suite)."""
     config = _config(
         40,
         seeds=1,
         random_start=False,
-        dqn=DQNConfig(batch_size=8, capacity=256, hidden=(16,), update_every=17),
+        dqn=DQNConfig(batch_size=8, capacity=256, hidden=(16,), update_every=3),
     )
+    monkeypatch.setattr(agent_loop, "UNROLL_MAX_STEPS", 2)
     assert config.dqn.update_every > agent_loop.UNROLL_MAX_STEPS
     rolled = train(config, jax.random.key(3))
     monkeypatch.setattr(agent_loop, "UNROLL_MAX_STEPS", config.dqn.update_every)
