@@ -4,13 +4,16 @@ setting of a results folder's runs, the maximum initial GRP (``dsmc.optimal``'s
 maximises the expected discounted return (``return_policy``), the objective DQN and PPO
 train for at the runs' rewards and discount.
 
-    python -m experiments.ceilings RESULTS_FOLDER [RESULTS_FOLDER ...] [--json OUT]
+    python -m experiments.ceilings RESULTS_FOLDER [RESULTS_FOLDER ...] [--discounts 0.995,0.999] [--json OUT]
 
 The two optima differ: at gamma < 1 the return-optimal policy drives faster than the safest
 one and crashes more (section 2.4's rewards give a crash -20 and the goal 100). Its GRP is
 the most a learner can reach that converges to what it is trained for, so "95% of the
 optimum" (issue 34) is within reach of such a learner only where this share is above 0.95.
 Exact, from rest at each start cell, a fresh episode of max_steps steps; no training.
+``--discounts`` adds rows for the same settings at other discounts: how far a learner trained
+with a larger gamma (``DQNConfig.gamma``) could come: the goal's reward then loses less to
+the steps taken to reach it, so the return-optimal policy trades less safety for speed.
 """
 
 from __future__ import annotations
@@ -57,9 +60,10 @@ def ceiling(map_name: str, params) -> dict:
     }
 
 
-def folder_ceilings(folders: list[Path]) -> list[dict]:
+def folder_ceilings(folders: list[Path], discounts=()) -> list[dict]:
     """``ceiling`` once per (map, environment parameters) of the folders' finished runs,
-    with the runs of each (``folder/run``)."""
+    with the runs of each (``folder/run``), at the runs' discount and at each of
+    ``discounts``."""
     settings: dict[tuple, list[str]] = {}
     for path in folders:
         folder = SweepFolder(path)
@@ -67,7 +71,22 @@ def folder_ceilings(folders: list[Path]) -> list[dict]:
             job = job_from_record(folder.run(slug).stored_config())
             params = job.config.env_params.replace(random_start=False)
             settings.setdefault((job.map, params), []).append(f"{path.name}/{slug}")
-    return [{**ceiling(name, params), "runs": runs} for (name, params), runs in settings.items()]
+    rows = []
+    for (name, params), runs in settings.items():
+        for discount in dict.fromkeys([float(params.discount), *discounts]):
+            rows.append({**ceiling(name, params.replace(discount=discount)), "runs": runs})
+    return rows
+
+
+def _discounts(text: str) -> tuple[float, ...]:
+    """``--discounts``: comma-separated numbers in (0, 1]."""
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of numbers") from None
+    if not all(0 < v <= 1 for v in values):
+        raise argparse.ArgumentTypeError(f"each discount must lie in (0, 1], got {text!r}")
+    return values
 
 
 def line(r: dict) -> str:
@@ -85,11 +104,17 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m experiments.ceilings", allow_abbrev=False)
     parser.add_argument("folders", nargs="+", type=Path, help="results folders (holding run folders)")
     parser.add_argument("--json", type=Path, help="write the rows to this file")
+    parser.add_argument(
+        "--discounts",
+        type=_discounts,
+        default=(),
+        help="also at these discounts (comma-separated, in (0, 1])",
+    )
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     if missing := [str(f) for f in args.folders if not f.is_dir()]:
         raise SweepError(f"not a folder: {', '.join(missing)}")
     check_json_target(args.json)
-    rows = folder_ceilings(args.folders)
+    rows = folder_ceilings(args.folders, args.discounts)
     if not rows:
         raise SweepError(f"no finished run in {', '.join(map(str, args.folders))}")
     print("\n".join(map(line, rows)))

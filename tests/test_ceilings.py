@@ -25,7 +25,35 @@ def test_the_return_optimal_policy_reaches_at_most_the_maximum_grp(tmp_path, cap
     assert "the return-optimal policy's" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("args", [["missing-folder"], [".", "--json", "."], ["tests"]])
+def test_other_discounts_add_rows_of_the_same_setting(tmp_path, finished_tiny_run):
+    out = tmp_path / "ceilings.json"
+    folder = str(finished_tiny_run.folder.parent)
+    assert ceilings.main([folder, "--discounts", "0.9,0.999,0.99", "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())
+    assert [r["discount"] for r in rows] == pytest.approx([0.99, 0.9, 0.999])  # the runs' own first, once
+    # the maximum GRP does not depend on the discount; the return-optimal policy's does
+    assert {round(r["max_initial_grp"], 6) for r in rows} == {round(rows[0]["max_initial_grp"], 6)}
+    assert rows[1]["max_initial_return"] < rows[0]["max_initial_return"] < rows[2]["max_initial_return"]
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["missing-folder"],
+        [".", "--json", "."],
+        ["tests"],
+        [".", "--discounts", "0.5,1.5"],
+        [".", "--discounts", "x"],
+    ],
+)
 def test_bad_arguments_get_one_error_line(args, capsys):
-    assert ceilings.main(args) == 2
-    assert capsys.readouterr().err.startswith("error:")
+    code = None
+    try:
+        code = ceilings.main(args)
+    except SystemExit as exit_:  # argparse's usage errors
+        code = exit_.code
+    assert code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") or err.splitlines()[-1].startswith(
+        "python -m experiments.ceilings: error:"
+    )
