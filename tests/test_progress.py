@@ -37,7 +37,7 @@ def test_the_live_bar_shows_episodes_eta_e_orig_and_the_last_frontier():
     eidp = next(line for line in lines if line.startswith(LABEL))
     # the later call had no U-stage: the bar keeps the frontier of the last one
     assert "42000/100000" in eidp and "ETA 0:55:00" in eidp
-    assert "E(J_O) 0.250 psi 0.50" in eidp and "frontier 68/85/126" in eidp
+    assert "E(J_O) 0.250 psi 0.50" in eidp and "frontier 68/85/126 (least over seeds)" in eidp
     dqn = next(line for line in lines if line.startswith("[2/2] DQN"))
     assert "15000/100000" in dqn and "ETA -:--:--" in dqn
     # at 80 columns the label and the statistics give way, the episodes and the ETA do not
@@ -89,7 +89,7 @@ def test_plain_lines_off_a_terminal(capsys):
     first, second = capsys.readouterr().err.splitlines()
     assert first.endswith(
         f"{LABEL}: 41000/100000 episodes useful 1.00 E(J_O) 0.125 psi 0.25 pseudo frontier 68/85/126 "
-        "loss 2.6 max|Q| 58 ETA 3332s"
+        "(least over seeds) loss 2.6 max|Q| 58 ETA 3332s"
     )
     assert second == f"{LABEL}: training"
 

@@ -45,7 +45,7 @@ class CallStats:
 
     @staticmethod
     def frontier_text(frontier: tuple[float, float, float]) -> str:
-        return "frontier {:.0f}/{:.0f}/{:.0f}".format(*frontier)
+        return "frontier {:.0f}/{:.0f}/{:.0f} (least over seeds)".format(*frontier)  # not the curves' means
 
     def line(self) -> str:
         """The plain line's note (the log's format)."""
