@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from dsmc.exact import action_values, policy_actions, policy_values, state_space
+from dsmc.exact import action_values, exact, policy_actions, state_space
 from racetrack_jax import NOOP_ACTION, RUNNING, EnvParams, Racetrack
 from racetrack_jax.policy import as_policy, is_stochastic, is_timed
 
@@ -37,8 +37,10 @@ class Regret:
     ``grp_loss`` and ``return_loss``, its terms of the decomposition (summed over the steps,
     the return's discounted); ``grp_step_loss`` and ``return_step_loss``, the one-step loss
     of pi's action there in a fresh episode (T steps left: rho's value minus that of pi's
-    action once, then rho); ``actions`` and ``reference_actions``, int32[S]. ``policy_grp``
-    and so on: the start line's mean values (exact), whose differences the terms sum to."""
+    action once, then rho); ``actions`` and ``reference_actions``, int32[S];
+    ``policy_returns``, pi's expected return of a fresh episode from each state (``dsmc.exact``).
+    ``policy_grp`` and so on: the start line's mean values (exact), whose differences the
+    terms sum to."""
 
     visits: jax.Array
     grp_loss: jax.Array
@@ -47,6 +49,7 @@ class Regret:
     return_step_loss: jax.Array
     actions: jax.Array
     reference_actions: jax.Array
+    policy_returns: jax.Array
     policy_grp: float
     reference_grp: float
     policy_return: float
@@ -85,9 +88,6 @@ def _decompose(succ, outcome, actions, reference, start, params: EnvParams, hori
     return visits, g, r, loss_g[-1], loss_r[-1], ref_g[-1][start].mean(), ref_r[-1][start].mean()
 
 
-_own_values = jax.jit(policy_values)
-
-
 def regret(env: Racetrack, params: EnvParams, policy, reference) -> Regret:
     """The decomposition of ``reference``'s start line GRP and return minus ``policy``'s
     (both deterministic and stationary, e.g. a greedy network and ``OptimalValues.
@@ -105,12 +105,12 @@ def regret(env: Racetrack, params: EnvParams, policy, reference) -> Regret:
     visits, grp_loss, return_loss, grp_step, return_step, ref_grp, ref_ret = _decompose(
         succ, outcome, actions, reference_actions, start, params, int(params.max_steps)
     )
-    own_grp, own_ret, _ = _own_values(succ, outcome, actions, params)
+    own = exact(env, params, policy)
     return Regret(
         visits=visits, grp_loss=grp_loss, return_loss=return_loss, grp_step_loss=grp_step,
-        return_step_loss=return_step, actions=actions,
-        reference_actions=reference_actions, policy_grp=float(own_grp[start].mean()), reference_grp=float(ref_grp),
-        policy_return=float(own_ret[start].mean()), reference_return=float(ref_ret),
+        return_step_loss=return_step, actions=actions, reference_actions=reference_actions,
+        policy_returns=own.ret, policy_grp=float(own.grp[start].mean()), reference_grp=float(ref_grp),
+        policy_return=float(own.ret[start].mean()), reference_return=float(ref_ret),
     )  # fmt: skip
 
 

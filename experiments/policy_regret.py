@@ -113,7 +113,7 @@ def run_regret(path: Path, top: int) -> dict:
     weight = np.maximum(loss, 0) * other
     cells = env.track.start_cells
     order = np.argsort(-loss)[:top]
-    q_pi = return_action_values(space, params, dsmc.exact(env, params, policy).ret)
+    q_pi = return_action_values(space, params, r.policy_returns)
     errors = q_errors(space, params, best, logits, q_pi, acts, visits) if run.config.learner == "dqn" else {}
     return (
         run_identity(path.name, job)
