@@ -78,14 +78,16 @@ def folder_ceilings(folders: list[Path], discounts=()) -> list[dict]:
     return rows
 
 
-def _discounts(text: str) -> tuple[float, ...]:
-    """``--discounts``: comma-separated numbers in (0, 1]."""
+def _discounts(text: str | None) -> tuple[float, ...]:
+    """``--discounts``: comma-separated numbers in (0, 1] (none when not given)."""
+    if text is None:
+        return ()
     try:
         values = tuple(float(v) for v in text.split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of numbers") from None
-    if not all(0 < v <= 1 for v in values):
-        raise argparse.ArgumentTypeError(f"each discount must lie in (0, 1], got {text!r}")
+        values = ()
+    if not values or not all(0 < v <= 1 for v in values):
+        raise SweepError(f"--discounts {text!r}: numbers in (0, 1], comma-separated")
     return values
 
 
@@ -104,17 +106,12 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m experiments.ceilings", allow_abbrev=False)
     parser.add_argument("folders", nargs="+", type=Path, help="results folders (holding run folders)")
     parser.add_argument("--json", type=Path, help="write the rows to this file")
-    parser.add_argument(
-        "--discounts",
-        type=_discounts,
-        default=(),
-        help="also at these discounts (comma-separated, in (0, 1])",
-    )
+    parser.add_argument("--discounts", help="also at these discounts (comma-separated, in (0, 1])")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     if missing := [str(f) for f in args.folders if not f.is_dir()]:
         raise SweepError(f"not a folder: {', '.join(missing)}")
     check_json_target(args.json)
-    rows = folder_ceilings(args.folders, args.discounts)
+    rows = folder_ceilings(args.folders, _discounts(args.discounts))
     if not rows:
         raise SweepError(f"no finished run in {', '.join(map(str, args.folders))}")
     print("\n".join(map(line, rows)))

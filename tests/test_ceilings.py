@@ -47,13 +47,5 @@ def test_other_discounts_add_rows_of_the_same_setting(tmp_path, finished_tiny_ru
     ],
 )
 def test_bad_arguments_get_one_error_line(args, capsys):
-    code = None
-    try:
-        code = ceilings.main(args)
-    except SystemExit as exit_:  # argparse's usage errors
-        code = exit_.code
-    assert code == 2
-    err = capsys.readouterr().err
-    assert err.startswith("error:") or err.splitlines()[-1].startswith(
-        "python -m experiments.ceilings: error:"
-    )
+    assert ceilings.main(args) == 2
+    assert capsys.readouterr().err.startswith("error:")
