@@ -20,6 +20,7 @@ from racetrack_jax.fields import Choice, Flag, Number, Sizes, check_fields
 from racetrack_jax.policy import GreedyPolicy
 
 REPLAY_MODES = ("uniform", "td", "region")
+LR_FALLS = ("episodes", "progress")  # what lr_end's fall follows
 MAX_CAPACITY = 10**8  # the thesis's |D| (Appendix A.1)
 
 
@@ -69,6 +70,11 @@ class DQNConfig:
     ``lr`` scaled by the rate's fall: on hansen-bigger every screened type, once it found
     the goal, plateaued at about 0.8 of the optimum with snapshots 1,000 episodes apart
     moving by up to 0.7 of it (docs/esr-plus.md), the noise a falling rate damps.
+    ``lr_fall``: what the fall follows: ``episodes`` (the share of the run's episodes
+    finished) or ``progress`` (the run's own progress in [0, 1] that ``update`` is given: ESR's
+    mean E(J_O) of the start line at the last L-stage, ``dsmc.esr.hooks``), so that the rate
+    falls as the start line is solved and not before: on maze, whose start line is found late
+    (71,000-85,000 episodes), the fall by episodes left two seeds of three without it.
     ``advantage_learning``: alpha of the advantage learning operator (Bellemare et al. 2016,
     "Increasing the action gap"), y - alpha (max_b Q_target(s, b) - Q_target(s, a)): it
     widens the gap between the best action's value and the others', so that errors of the
@@ -99,6 +105,7 @@ class DQNConfig:
     layer_norm: bool = False
     n_step: int = 1
     lr_end: float | None = None
+    lr_fall: str = "episodes"
     advantage_learning: float = 0.0
 
     def __post_init__(self):
@@ -107,6 +114,8 @@ class DQNConfig:
             raise ValueError(
                 f"DQNConfig.capacity must be at least batch_size ({self.batch_size}), got {self.capacity}"
             )
+        if self.lr_fall != "episodes" and self.lr_end is None:
+            raise ValueError(f"DQNConfig: lr_fall {self.lr_fall!r} needs lr_end, the rate it falls to")
         if not self.eps_end <= self.eps_start:
             raise ValueError(f"DQNConfig: need eps_end <= eps_start, got {self.eps_end} and {self.eps_start}")
 
@@ -133,6 +142,7 @@ DQN_FIELDS = {
     "layer_norm": Flag(),
     "n_step": Number(1, 100, whole=True),
     "lr_end": Number(0.0, 1e12, optional=True),
+    "lr_fall": Choice(LR_FALLS),
     "advantage_learning": Number(0.0, 0.99),  # below 1: Bellemare et al.'s condition
 }
 
@@ -305,10 +315,13 @@ class DQN:
         priority = self.new_priority(state, items, region_priority)
         return state.replace(replay=rb.replay_add(state.replay, items, priority, active))
 
-    def update(self, state: DQNState, words: jax.Array, active: jax.Array) -> DQNState:
+    def update(
+        self, state: DQNState, words: jax.Array, active: jax.Array, progress: jax.Array = 0.0
+    ) -> DQNState:
         """One gradient step on a minibatch drawn with ``words`` (uint32[batch_size])
         (Algorithm 2 lines 9-12, Algorithm 3 lines 10-14) and the soft target update; no
-        change unless active and the buffer holds a batch."""
+        change unless active and the buffer holds a batch. ``progress`` (float32 in [0, 1]):
+        the run's, which ``lr_fall = "progress"`` follows."""
         cfg = self.config
         replay = state.replay
         if cfg.replay == "uniform":
@@ -343,8 +356,10 @@ class DQN:
         (loss, (td, q_sa)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
         updates, opt_state = self.optimizer.update(grads, state.opt_state, state.params)
         if cfg.lr_end is not None:  # static: without it the thesis's program is unchanged
-            progress = jnp.minimum(state.episodes / self.episodes, 1.0)
-            updates = jax.tree.map(lambda u: u * (1.0 + (cfg.lr_end / cfg.lr - 1.0) * progress), updates)
+            fallen = (
+                progress if cfg.lr_fall == "progress" else jnp.minimum(state.episodes / self.episodes, 1.0)
+            )
+            updates = jax.tree.map(lambda u: u * (1.0 + (cfg.lr_end / cfg.lr - 1.0) * fallen), updates)
         params = optax.apply_updates(state.params, updates)
         ready = active & (replay.size >= cfg.batch_size)
         if cfg.replay == "td" and cfg.per_refresh:

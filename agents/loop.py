@@ -68,7 +68,7 @@ class Learner(Protocol):
     def init(self, key: jax.Array) -> Any: ...
     def act(self, state: Any, obs: jax.Array, u: jax.Array) -> tuple[jax.Array, dict]: ...
     def store(self, state, items: Transition, info: dict, priority, active) -> Any: ...  # [K] leaves
-    def update(self, state: Any, words: jax.Array, active: jax.Array) -> Any: ...
+    def update(self, state: Any, words: jax.Array, active: jax.Array, progress: jax.Array) -> Any: ...
     def end_episode(self, state: Any, finished: jax.Array) -> Any: ...
     def policy(self, state: Any) -> Any: ...  # the greedy policy (``racetrack_jax.policy``)
     def value(self, state: Any, obs: jax.Array) -> jax.Array: ...  # V(s)
@@ -179,6 +179,9 @@ class Spec:
     observer: Observer | None = struct.field(pytree_node=False)
     block: int | None = struct.field(pytree_node=False)  # episodes between boundaries (None: none)
     episodes: int = struct.field(pytree_node=False)  # episodes of the run (the records' length)
+    # hook_state -> float32 in [0, 1]: the run's progress, which the learner's schedules may
+    # follow (ESR: the start line's mean E(J_O)); None: 0
+    progress: Callable | None = struct.field(pytree_node=False, default=None)
 
 
 def fresh_episode(env: Racetrack, starts: Starts, u: jax.Array) -> Episode:
@@ -295,7 +298,8 @@ def chunk_end(spec: Spec, s: LoopState, out: StepOutput, words: jax.Array) -> Lo
         at = record.pop("at")
         records = {k: s.records[k].at[at].set(v, mode="drop") for k, v in record.items()}
     with jax.named_scope("update"):
-        learner_state = spec.learner.update(learner_state, words, out.moved[-1])
+        progress = jnp.float32(0.0) if spec.progress is None else spec.progress(s.hook_state)
+        learner_state = spec.learner.update(learner_state, words, out.moved[-1], progress)
     return s.replace(learner=learner_state, records=records)
 
 

@@ -1,6 +1,8 @@
 """The project's learner options beside the thesis's DQN and PPO (issue 34): double
 Q-learning, layer normalisation, n-step targets, advantage learning, normalised advantages."""
 
+from types import SimpleNamespace
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -8,10 +10,12 @@ import pytest
 
 from agents import replay as rb
 from agents.dqn import DQN, DQNConfig, td_loss
-from agents.loop import Transition
+from agents.loop import Spec, Transition, advance, init_state
 from agents.networks import MLP
 from agents.ppo import PPO, PPOConfig
+from agents.starts import make_starts
 from dsmc.esr import RunConfig, StageConfig, start_grp_curves
+from dsmc.esr.hooks import ESRHooks
 from racetrack_jax import EnvParams, Racetrack, is_terminal, load_track, transition_reward
 
 NOISE = 0.1
@@ -244,17 +248,75 @@ def test_a_falling_learning_rate_is_adam_at_the_rate_the_run_has_reached(env):
     items = _as_items(steps, env)
     words = jnp.arange(32, dtype=jnp.uint32) * jnp.uint32(2654435761)
 
-    def stepped(lr, lr_end=None, episodes=0):
-        learner = DQN(
-            env, params, DQNConfig(lr=lr, lr_end=lr_end, batch_size=32, capacity=4096), episodes=100
-        )
+    def stepped(lr, lr_end=None, episodes=0, lr_fall="episodes", progress=0.0):
+        config = DQNConfig(lr=lr, lr_end=lr_end, lr_fall=lr_fall, batch_size=32, capacity=4096)
+        learner = DQN(env, params, config, episodes=100)
         state = learner.init(jax.random.key(0))
         replay = rb.replay_add(state.replay, items, jnp.ones(len(steps)), jnp.ones(len(steps), bool))
         state = state.replace(replay=replay, episodes=jnp.int32(episodes))
-        return learner.update(state, words, jnp.bool_(True)).params
+        return learner.update(state, words, jnp.bool_(True), jnp.float32(progress)).params
 
     leaves = lambda tree: np.concatenate([np.ravel(x) for x in jax.tree.leaves(tree)])
     falling = leaves(stepped(1e-3, lr_end=0.0, episodes=50))
     np.testing.assert_allclose(falling, leaves(stepped(5e-4, episodes=50)), rtol=1e-5, atol=1e-7)
     assert not np.allclose(falling, leaves(stepped(1e-3, episodes=50)), rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(leaves(stepped(1e-3, lr_end=0.0)), leaves(stepped(1e-3)), rtol=1e-5, atol=1e-7)
+    # lr_fall = "progress": the rate follows the progress it is given, not the episodes
+    by_progress = lambda episodes, progress: leaves(
+        stepped(1e-3, lr_end=0.0, episodes=episodes, lr_fall="progress", progress=progress)
+    )
+    np.testing.assert_allclose(
+        by_progress(100, 0.5), leaves(stepped(5e-4, episodes=100)), rtol=1e-5, atol=1e-7
+    )
+    np.testing.assert_allclose(by_progress(90, 0.0), leaves(stepped(1e-3, episodes=90)), rtol=1e-5, atol=1e-7)
+
+
+def test_the_loop_gives_the_learner_the_run_s_progress(env):
+    """The loop hands ``Spec.progress`` of the hook state to every update: with the rate
+    falling to 0 by progress and a progress of 1, 20 episodes of training leave the
+    parameters as they began; with no progress (0) the same run moves them."""
+    params = EnvParams(noise_prob=NOISE)
+    config = DQNConfig(lr_end=0.0, lr_fall="progress", batch_size=16, capacity=4096, update_every=1)
+    learner = DQN(env, params, config, episodes=20)
+    starts = make_starts(np.asarray(env.track.start_cells[:1]), np.zeros((1, 2), np.int32), [1.0], [1.0])
+
+    def trained(progress):
+        spec = Spec(
+            env=env, params=params, learner=learner, observer=None, block=None, episodes=20, progress=progress
+        )
+        state = init_state(spec, jax.random.key(2), [0], starts)
+        before = state.learner.params
+        state, _ = jax.jit(lambda s: advance(spec, None, s, jnp.array([20])))(state)
+        assert int(state.learner.updates[0]) > 0
+        return before, state.learner.params
+
+    same = lambda a, b: all(
+        np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True)
+    )
+    assert same(*trained(lambda hook_state: jnp.float32(1.0)))
+    assert not same(*trained(None))
+
+
+def test_esr_s_progress_is_the_start_line_s_mean_e_j_o():
+    esr = SimpleNamespace(e_orig=jnp.array([0.2, 0.6, 0.4]))
+    assert float(ESRHooks.progress(esr)) == pytest.approx(0.4)
+    assert float(ESRHooks.progress(SimpleNamespace(e_orig=jnp.array([1.5, 1.5])))) == 1.0
+
+
+def test_a_rate_falling_by_progress_needs_its_end_and_the_stages():
+    with pytest.raises(ValueError, match="lr_fall 'progress' needs lr_end"):
+        DQNConfig(lr_fall="progress")
+    with pytest.raises(ValueError, match="lr_fall"):
+        DQNConfig(lr_end=1e-4, lr_fall="by the clock")
+    with pytest.raises(ValueError, match="only the stages measure"):
+        RunConfig(
+            map="barto-small",
+            stage=StageConfig(method="none"),
+            dqn=DQNConfig(lr_end=1e-4, lr_fall="progress"),
+        )
+    staged = RunConfig(
+        map="barto-small",
+        stage=StageConfig(method="eidp", strategy="random", limit="max"),
+        dqn=DQNConfig(lr_end=1e-4, lr_fall="progress"),
+    )
+    assert staged.dqn.lr_fall == "progress"

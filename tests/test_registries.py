@@ -25,7 +25,7 @@ class MostVisitedStrategy(RandomStrategy):
 class FrozenDQN(DQN):
     """A toy learner: DQN's acting and replay, and no gradient step ever."""
 
-    def update(self, state, words, active):
+    def update(self, state, words, active, progress):
         return state
 
 

@@ -120,6 +120,11 @@ class RunConfig:
                 "reward: use it with prop = 'grp' or without stages"
             )
         kind = self.kind
+        if kind.section == "dqn" and self.dqn.lr_fall == "progress" and not stage.staged:
+            raise ValueError(
+                "lr_fall = 'progress' follows the start line's E(J_O), which only the stages "
+                f"measure: use it with a staged method, not {stage.method!r}"
+            )
         if stage.needs_region_priorities and kind.replay is None:
             with_replay = ", ".join(n for n, k in LEARNER_KINDS.items() if k.replay is not None)
             raise ValueError(

@@ -132,6 +132,7 @@ class Run:
             observer=None if self.hooks is None else self.hooks.observer,
             block=self.block if self.staged else None,
             episodes=cfg.episodes,
+            progress=None if self.hooks is None else self.hooks.progress,
         )
         on_boundary = None if self.hooks is None else self.hooks.on_boundary
         # the loop state is donated: replay buffers are updated in place, never copied per call

@@ -171,6 +171,12 @@ class ESRHooks:
             )
         return refresh_starts(self.config.stage, starts, esr.e_orig, pseudo)
 
+    @staticmethod
+    def progress(esr: ESRState) -> jax.Array:
+        """The run's progress for the learner's schedules (``DQNConfig.lr_fall``): the start
+        line's mean E(J_O) at the last L-stage, in [0, 1] (0 before the first)."""
+        return jnp.clip(jnp.mean(esr.e_orig), 0.0, 1.0)
+
     def l_stage(self, learner_state, esr: ESRState, starts, key, episode):
         """Evaluate the original regions and update psi (Algorithm 7 lines 20-23)."""
         stage = self.config.stage
