@@ -315,9 +315,7 @@ class DQN:
         priority = self.new_priority(state, items, region_priority)
         return state.replace(replay=rb.replay_add(state.replay, items, priority, active))
 
-    def update(
-        self, state: DQNState, words: jax.Array, active: jax.Array, progress: jax.Array = 0.0
-    ) -> DQNState:
+    def update(self, state: DQNState, words: jax.Array, active: jax.Array, progress: jax.Array) -> DQNState:
         """One gradient step on a minibatch drawn with ``words`` (uint32[batch_size])
         (Algorithm 2 lines 9-12, Algorithm 3 lines 10-14) and the soft target update; no
         change unless active and the buffer holds a batch. ``progress`` (float32 in [0, 1]):

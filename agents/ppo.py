@@ -153,9 +153,7 @@ class PPO:
         rollout = jax.tree.map(lambda column, value: value.astype(column.dtype), state.rollout, items)
         return state.replace(rollout=rollout, logp=info["logp"], valid=active)
 
-    def update(
-        self, state: PPOState, words: jax.Array, active: jax.Array, progress: jax.Array = 0.0
-    ) -> PPOState:
+    def update(self, state: PPOState, words: jax.Array, active: jax.Array, progress: jax.Array) -> PPOState:
         """M epochs on the rollout (Algorithm 4 lines 7-14); steps of an idle seed are masked.
         ``progress``: the run's (the loop's contract); no schedule of PPO follows it."""
         cfg, env = self.config, self.env

@@ -373,7 +373,9 @@ def test_dqnpr_sets_a_priority_once_unless_per_refresh(env):
     before = np.asarray(rb.priorities(state.replay))
     for per_refresh, changed in ((False, 0), (True, 1)):
         refresh = DQN(env, params, dataclasses.replace(config, per_refresh=per_refresh), episodes=60)
-        after = refresh.update(state, jax.random.bits(jax.random.key(5), (32,)), jnp.bool_(True))
+        after = refresh.update(
+            state, jax.random.bits(jax.random.key(5), (32,)), jnp.bool_(True), jnp.float32(0.0)
+        )
         assert int(after.updates) == int(state.updates) + 1  # the gradient step was taken
         moved = (np.asarray(rb.priorities(after.replay)) != before).sum()
         assert (moved > 0) == bool(changed), moved  # refreshed: the sampled transitions' priorities

@@ -191,7 +191,7 @@ def test_advantage_learning_reaches_the_update(env):
         options = {} if alpha is None else {"advantage_learning": alpha}
         learner = DQN(env, params, DQNConfig(batch_size=32, **options), episodes=10)
         state = learner.store(learner.init(jax.random.key(0)), items, None, jnp.ones(k), jnp.ones(k, bool))
-        after[alpha] = jax.tree.leaves(learner.update(state, words, jnp.bool_(True)).params)
+        after[alpha] = jax.tree.leaves(learner.update(state, words, jnp.bool_(True), jnp.float32(0.0)).params)
     for a, b, c in zip(after[None], after[0.0], after[0.9], strict=True):
         np.testing.assert_array_equal(a, b)
         assert np.isfinite(c).all()
@@ -232,7 +232,7 @@ def test_normalized_advantages_make_the_actor_update_blind_to_the_reward_scale(e
             zero = jax.tree.map(jnp.zeros_like, state.critic_params)  # V = 0 everywhere
             state = state.replace(critic_params=zero, critic_opt=learner.critic_opt.init(zero))
             state = state.replace(rollout=rollout, logp=jnp.full(k, -np.log(9.0)), valid=jnp.ones(k, bool))
-            after = learner.update(state, jnp.zeros(0, jnp.uint32), jnp.bool_(True))
+            after = learner.update(state, jnp.zeros(0, jnp.uint32), jnp.bool_(True), jnp.float32(0.0))
             actors[normalize, scale] = after.actor_params
     leaves = lambda tree: np.concatenate([np.ravel(x) for x in jax.tree.leaves(tree)])
     same = lambda a, b: np.allclose(leaves(a), leaves(b), atol=1e-6)
