@@ -80,6 +80,8 @@ def test_the_screening_changes_only_its_named_options_against_the_committed_run(
         "EIDP-G random regions2 joint advantage learning": {"dqn.advantage_learning"},
         "EIDP-G random regions2 joint gamma 0.995": {"dqn.gamma"},
         "EIDP-G random regions2 joint lr by progress": {"dqn.lr_end", "dqn.lr_fall"},
+        "EIDP-G random regions2 joint wide lr falling": {"dqn.hidden", "dqn.lr_end"},
+        "EIDP-G random regions2 joint wide lr by progress": {"dqn.hidden", "dqn.lr_end", "dqn.lr_fall"},
     }
     assert _changed_keys("EPRP-G_random_max__maze__0.25", "screen-esr-plus-maze") == {
         "EPRP-G random max lr falling": {"dqn.lr_end", "snapshot_average"},
