@@ -86,6 +86,7 @@ def test_the_screening_changes_only_its_named_options_against_the_committed_run(
     assert _changed_keys("EPRP-G_random_max__maze__0.25", "screen-esr-plus-maze") == {
         "EPRP-G random max lr falling": {"dqn.lr_end", "snapshot_average"},
         "EPRP-G random max lr by progress": {"dqn.lr_end", "dqn.lr_fall", "snapshot_average"},
+        "EPRP-G random max wide": {"dqn.hidden", "snapshot_average"},
         "EPRP-G random max double": {"dqn.double", "snapshot_average"},
         "EPRP-G random max layer norm": {"dqn.layer_norm", "snapshot_average"},
         "EPRP-G random max": {"snapshot_average"},  # its training the committed run's
