@@ -95,6 +95,7 @@ def test_the_screening_changes_only_its_named_options_against_the_committed_run(
         "EIDP-G random max joint": {"stage.eidp_share", "snapshot_average"},
         "EIDP-G random max joint lr falling": {"stage.eidp_share", "dqn.lr_end", "snapshot_average"},
         "EIDP-G random max joint to psi": {"stage.eidp_share", "snapshot_average"},
+        "EIDP-G random max wide": {"dqn.hidden", "snapshot_average"},
     }
 
 
