@@ -99,6 +99,41 @@ def test_the_screening_changes_only_its_named_options_against_the_committed_run(
     }
 
 
+def test_esr_plus_is_each_maps_thesis_type_with_the_screened_options():
+    """esr-plus runs, per map, thesis-g-best's committed type with the options the screens
+    found better, and nothing else; its hansen-bigger and river-deadend types differ from
+    their screen runs only in the seed count (and the averaged scoring the precision screen
+    did after the fact), so their seeds 0-2 train as those runs did."""
+    from experiments.sweep.files import config_changes
+    from experiments.sweep.presets import job_record
+
+    def changed(folder: str, job) -> set[str]:
+        stored = json.loads((ROOT / "results" / folder / "config.json").read_text())
+        return {c.split(":")[0] for c in config_changes(stored, job_record(job), ignore=("agent",))}
+
+    thesis = {
+        "hansen-bigger": ("reproduction/EIDP-G_random_regions2__hansen-bigger__0.25", {"stage.eidp_share"}),
+        "maze": ("reproduction/EPRP-G_random_max__maze__0.25", set()),
+        "river-deadend": ("reproduction/EIDP-G_random_max__river-deadend__0.5", set()),
+    }
+    screen = {
+        "hansen-bigger": (
+            "esr-plus-precision/EIDP-G_random_regions2_joint_wide__hansen-bigger__0.25",
+            {"snapshot_average"},
+        ),
+        "river-deadend": ("esr-plus-river/EIDP-G_random_max_wide__river-deadend__0.5", set()),
+    }
+    jobs = build_jobs(load_preset("esr-plus"))
+    assert sorted(j.map for j in jobs) == ["hansen-bigger", "maze", "river-deadend"]
+    for job in jobs:
+        folder, extra = thesis[job.map]
+        assert changed(folder, job) == {"dqn.hidden", "seeds", "snapshot_average"} | extra, job.agent
+        if job.map in screen:
+            folder, extra = screen[job.map]
+            assert changed(folder, job) == {"seeds"} | extra, job.agent
+    assert {j.config.seeds for j in jobs} == {5} and {j.config.dqn.hidden for j in jobs} == {(256, 256)}
+
+
 def test_collision_rule_is_a_run_option(tmp_path):
     preset = tmp_path / "anywall.toml"
     preset.write_text(
