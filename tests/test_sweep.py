@@ -42,15 +42,21 @@ def test_presets_expand_to_the_thesis_grids():
     assert {j.config.stage.limit for j in hansen if j.config.stage.restarts} == {"regions2"}
 
 
-def _changed_keys(committed_run: str, preset: str) -> dict[str, set[str]]:
-    """Per agent type of ``preset``, the config keys in which it differs from the committed
-    run ``committed_run`` of ``results/reproduction``."""
+def _job_changes(committed_run: str, job) -> set[str]:
+    """The config keys in which ``job`` differs from the committed run ``committed_run``
+    (a folder under ``results/``), its agent name aside."""
     from experiments.sweep.files import config_changes
     from experiments.sweep.presets import job_record
 
-    stored = json.loads((ROOT / "results/reproduction" / committed_run / "config.json").read_text())
+    stored = json.loads((ROOT / "results" / committed_run / "config.json").read_text())
+    return {c.split(":")[0] for c in config_changes(stored, job_record(job), ignore=("agent",))}
+
+
+def _changed_keys(committed_run: str, preset: str) -> dict[str, set[str]]:
+    """Per agent type of ``preset``, the config keys in which it differs from the committed
+    run ``committed_run`` of ``results/reproduction``."""
     return {
-        job.agent: {c.split(":")[0] for c in config_changes(stored, job_record(job), ignore=("agent",))}
+        job.agent: _job_changes(f"reproduction/{committed_run}", job)
         for job in build_jobs(load_preset(preset))
     }
 
@@ -104,13 +110,6 @@ def test_esr_plus_is_each_maps_thesis_type_with_the_screened_options():
     found better, and nothing else; its hansen-bigger and river-deadend types differ from
     their screen runs only in the seed count (and the averaged scoring the precision screen
     did after the fact), so their seeds 0-2 train as those runs did."""
-    from experiments.sweep.files import config_changes
-    from experiments.sweep.presets import job_record
-
-    def changed(folder: str, job) -> set[str]:
-        stored = json.loads((ROOT / "results" / folder / "config.json").read_text())
-        return {c.split(":")[0] for c in config_changes(stored, job_record(job), ignore=("agent",))}
-
     thesis = {
         "hansen-bigger": ("reproduction/EIDP-G_random_regions2__hansen-bigger__0.25", {"stage.eidp_share"}),
         "maze": ("reproduction/EPRP-G_random_max__maze__0.25", set()),
@@ -127,10 +126,10 @@ def test_esr_plus_is_each_maps_thesis_type_with_the_screened_options():
     assert sorted(j.map for j in jobs) == ["hansen-bigger", "maze", "river-deadend"]
     for job in jobs:
         folder, extra = thesis[job.map]
-        assert changed(folder, job) == {"dqn.hidden", "seeds", "snapshot_average"} | extra, job.agent
+        assert _job_changes(folder, job) == {"dqn.hidden", "seeds", "snapshot_average"} | extra, job.agent
         if job.map in screen:
             folder, extra = screen[job.map]
-            assert changed(folder, job) == {"seeds"} | extra, job.agent
+            assert _job_changes(folder, job) == {"seeds"} | extra, job.agent
     assert {j.config.seeds for j in jobs} == {5} and {j.config.dqn.hidden for j in jobs} == {(256, 256)}
 
 
