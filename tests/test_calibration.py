@@ -69,6 +69,9 @@ def test_a_committed_run_calibrates_its_agent_type_then_its_kind(tmp_path):
     assert calibration.estimate(other, "exact").basis == "committed runs of kind"
     assert calibration.estimate(dqn, "exact") is None  # another method: nothing committed of it
     assert calibration.estimate(eidp, "smc") is None  # another final evaluation engine
+    wider = dataclasses.replace(eidp.config.dqn, hidden=(256, 256))
+    wide = dataclasses.replace(eidp, agent="EIDP-G wide", config=dataclasses.replace(eidp.config, dqn=wider))
+    assert calibration.estimate(wide, "exact") is None  # another network: its cost is not the 64-unit one's
 
 
 def test_the_estimate_counts_finished_runs_as_done_and_partial_ones_by_what_is_left(tmp_path):

@@ -250,7 +250,7 @@ def estimate(
     """Seconds per job on this machine, for the work not yet done in ``out``: a finished run
     costs 0; a run that ``calibration`` (the committed runs) covers costs what they took,
     scaled to this machine; any other is probed, one training probe per kind of run (map,
-    noise, learner, method), its episode length from finished runs (``_probed``)."""
+    noise, learner, method, network widths, seeds), its episode length from finished runs (``_probed``)."""
     lengths = finished_lengths([*([out] if out else []), *committed_folders()])
     probes: dict[tuple, tuple[str, Probe]] = {}
     result = []
@@ -261,7 +261,14 @@ def estimate(
         else:
             found = calibration.estimate(job, engine) if calibration else None
         if found is None:
-            kind = (cfg.map, float(cfg.noise), cfg.learner, cfg.stage.method, cfg.seeds)
+            kind = (
+                cfg.map,
+                float(cfg.noise),
+                cfg.learner,
+                cfg.stage.method,
+                cfg.learner_config.hidden,
+                cfg.seeds,
+            )
             if kind not in probes:
                 print(
                     f"probing {job.agent} @ {job.map} ({k + 1} of {len(jobs)})", file=sys.stderr, flush=True
@@ -347,10 +354,10 @@ def print_estimate(
     print(
         "(basis: 'committed run' is the time a run of the same configuration kept in results/ took, two "
         "runs at once on a 2-core machine, scaled by episodes x seeds and by this machine's speed against "
-        "that one's; 'committed runs of kind' the same from runs of the map, noise, learner and method; "
-        "'probe' a short training run here, alone, with the episode length of finished runs of its kind, "
-        "of the map, or uncalibrated: between the probe's and max_steps. Anything else the machine runs "
-        "meanwhile slows the runs further)"
+        "that one's; 'committed runs of kind' the same from runs of the map, noise, learner, method and "
+        "network widths; 'probe' a short training run here, alone, with the episode length of finished runs "
+        "of its kind, of the map, or uncalibrated: between the probe's and max_steps. Anything else the "
+        "machine runs meanwhile slows the runs further)"
     )
     largest = max(2 * m + x for m, x in zip(memory, space, strict=True))
     print(

@@ -1,5 +1,5 @@
 """The dry run's estimate from runs kept in the repository: what a finished run of the same
-agent type (or, failing that, of the same kind: map, noise, learner and method) took on
+agent type (or, failing that, of the same kind: map, noise, learner, method, network widths) took on
 the machine that ran it, read from its log, and scaled to this machine by a short fixed
 benchmark timed here and on that machine (``results/calibration.json``). Runs that no
 committed run calibrates are probed (``experiments.sweep.budget``)."""
@@ -22,6 +22,7 @@ import numpy as np
 import optax
 
 from agents.networks import MLP
+from dsmc.esr.config import LEARNER_KINDS
 from experiments.sweep.cores import cpu_model
 from experiments.sweep.errors import SweepError
 from experiments.sweep.files import config_changes
@@ -45,18 +46,24 @@ class Estimate:
 
 @dataclasses.dataclass(frozen=True)
 class Measured:
-    """A finished run's measured cost: its config record (``config.json``), row and the
-    seconds its log shows (training, final evaluation)."""
+    """A finished run's measured cost: its config record (``config.json``), row, the seconds
+    its log shows (training, final evaluation), and its ``kind``: map, noise, learner,
+    method, the network's widths and the final evaluation's engine. The widths belong to the
+    kind: a network of 256-unit layers took about 4 times the time per episode of the
+    64-unit one on hansen-bigger (docs/esr-plus.md)."""
 
     config: dict
     row: dict
     train_s: float
     evaluation_s: float
+    kind: tuple
 
-    @property
-    def kind(self) -> tuple:
-        row = self.row
-        return (row["map"], float(row["noise"]), row["learner"], row["method"], row["final_eval"])
+    @classmethod
+    def read(cls, config: dict, row: dict, train_s: float, evaluation_s: float) -> Measured:
+        """Raises KeyError where the record lacks a field of the kind."""
+        hidden = tuple(config[LEARNER_KINDS[row["learner"]].section]["hidden"])
+        kind = (row["map"], float(row["noise"]), row["learner"], row["method"], hidden, row["final_eval"])
+        return cls(config, row, train_s, evaluation_s, kind)
 
     def seconds_for(self, cfg) -> float:
         """Its seconds scaled to ``cfg``: training by episodes x seeds, the final evaluation by
@@ -89,7 +96,7 @@ def committed_runs(root: Path = RESULTS) -> list[Measured]:
             try:
                 summary, config, time_ = run.summary(), run.stored_config(), run.logged_time()
                 if time_ is not None and config is not None:
-                    runs.append(Measured(config, summary["row"], time_.train_s, time_.evaluation_s))
+                    runs.append(Measured.read(config, summary["row"], time_.train_s, time_.evaluation_s))
             except (SweepError, KeyError, TypeError, ValueError):
                 continue  # an older or damaged run calibrates nothing
     return runs
@@ -164,10 +171,10 @@ class Calibration:
 
     def estimate(self, job: Job, engine: str) -> Estimate | None:
         """The job's seconds here from the committed runs of its agent type (the same config
-        record: ``config_changes``), else of its kind (map, noise, learner, method, final
-        evaluation engine; the range is theirs); None where none matches."""
+        record: ``config_changes``), else of its kind (``Measured.kind``; the range is theirs);
+        None where none matches."""
         cfg, wanted = job.config, job_record(job)
-        kind = (cfg.map, float(cfg.noise), cfg.learner, cfg.stage.method, engine)
+        kind = (cfg.map, float(cfg.noise), cfg.learner, cfg.stage.method, cfg.learner_config.hidden, engine)
         same_kind = [m for m in self.runs if m.kind == kind]
         scaled = ("track_sha1", "episodes", "seeds", "snapshot_every")  # seconds_for scales these
         same_type = [m for m in same_kind if not config_changes(m.config, wanted, ignore=scaled)]
