@@ -44,6 +44,12 @@ class Estimate:
     basis: str
 
 
+def run_kind(map_name, noise, learner, method, hidden, engine) -> tuple:
+    """The key that a committed run and a job must share for one to calibrate the other:
+    one place for its fields and their order, read from a run's record or a job's config."""
+    return (map_name, float(noise), learner, method, tuple(hidden), engine)
+
+
 @dataclasses.dataclass(frozen=True)
 class Measured:
     """A finished run's measured cost: its config record (``config.json``), row, the seconds
@@ -61,8 +67,8 @@ class Measured:
     @classmethod
     def read(cls, config: dict, row: dict, train_s: float, evaluation_s: float) -> Measured:
         """Raises KeyError where the record lacks a field of the kind."""
-        hidden = tuple(config[LEARNER_KINDS[row["learner"]].section]["hidden"])
-        kind = (row["map"], float(row["noise"]), row["learner"], row["method"], hidden, row["final_eval"])
+        hidden = config[LEARNER_KINDS[row["learner"]].section]["hidden"]
+        kind = run_kind(row["map"], row["noise"], row["learner"], row["method"], hidden, row["final_eval"])
         return cls(config, row, train_s, evaluation_s, kind)
 
     def seconds_for(self, cfg) -> float:
@@ -174,7 +180,7 @@ class Calibration:
         record: ``config_changes``), else of its kind (``Measured.kind``; the range is theirs);
         None where none matches."""
         cfg, wanted = job.config, job_record(job)
-        kind = (cfg.map, float(cfg.noise), cfg.learner, cfg.stage.method, cfg.learner_config.hidden, engine)
+        kind = run_kind(cfg.map, cfg.noise, cfg.learner, cfg.stage.method, cfg.learner_config.hidden, engine)
         same_kind = [m for m in self.runs if m.kind == kind]
         scaled = ("track_sha1", "episodes", "seeds", "snapshot_every")  # seconds_for scales these
         same_type = [m for m in same_kind if not config_changes(m.config, wanted, ignore=scaled)]
