@@ -1,6 +1,7 @@
 """Each run's best snapshot start cell by start cell, from a finished run's kept files."""
 
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -62,3 +63,19 @@ def test_a_run_records_the_commit_of_the_code_it_ran(finished_tiny_run, tmp_path
     process = finished_tiny_run.summary["process"]
     assert process["commit"] == head[1] and isinstance(process["tree_modified"], bool)
     assert source_commit(SOURCE_ROOT / "experiments") == {} and source_commit(tmp_path) == {}
+
+
+def test_process_record_names_the_vector_isa_and_xla_flags(finished_tiny_run, tmp_path):
+    """XLA's float results depend on the CPU's vector instructions and XLA_FLAGS, so a run's
+    record keeps both; the ISA is the widest the cpuinfo flags list."""
+    from experiments.sweep.cores import VECTOR_ISAS, cpu_vector_isa
+
+    process = finished_tiny_run.summary["process"]
+    assert process["cpu_isa"] in (*VECTOR_ISAS, "")
+    assert process["xla_flags"] == os.environ.get("XLA_FLAGS", "")
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text("model name\t: x\nflags\t\t: fpu sse4_2 avx avx2 fma\n")
+    assert cpu_vector_isa(cpuinfo) == "avx2"
+    cpuinfo.write_text("flags\t\t: fpu sse2\n")
+    assert cpu_vector_isa(cpuinfo) == ""
+    assert cpu_vector_isa(tmp_path / "absent") == ""

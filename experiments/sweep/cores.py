@@ -1,6 +1,6 @@
 """The CPU this process runs on: the cores it may use (the one count behind the sweep's
-default ``--jobs`` and the test suite's workers, ``tests/conftest.py``) and its model name
-(recorded with each run). No JAX here, so that reading it costs nothing at start-up."""
+default ``--jobs`` and the test suite's workers, ``tests/conftest.py``), its model name and
+its widest vector instruction set (both recorded with each run). No JAX here, so that reading it costs nothing at start-up."""
 
 from __future__ import annotations
 
@@ -25,3 +25,21 @@ def cpu_model() -> str:
     except OSError:
         pass
     return platform.machine()
+
+
+# widest first: XLA's CPU code uses the widest the CPU has (capped by XLA_FLAGS'
+# --xla_cpu_max_isa), and its float results depend on it (docs/reproduction.md, "Commands")
+VECTOR_ISAS = ("avx512f", "avx2", "avx", "sse4_2")
+
+
+def cpu_vector_isa(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
+    """The widest of ``VECTOR_ISAS`` that the CPU's flags (Linux's ``cpuinfo``) list, ""
+    where none is or they cannot be read (another OS, another architecture)."""
+    try:
+        for line in cpuinfo.read_text().splitlines():
+            if line.startswith("flags"):
+                flags = set(line.split(":", 1)[1].split())
+                return next((isa for isa in VECTOR_ISAS if isa in flags), "")
+    except OSError:
+        pass
+    return ""

@@ -19,7 +19,7 @@ import dsmc
 from dsmc.esr import CallResult, DivergenceError, Run, watch_divergence
 from experiments.evaluate import final_evaluation
 from experiments.sweep.budget import physical_memory
-from experiments.sweep.cores import cpu_model
+from experiments.sweep.cores import cpu_model, cpu_vector_isa
 from experiments.sweep.errors import SweepError
 from experiments.sweep.folder import RunFolder
 from experiments.sweep.presets import Job, job_record
@@ -166,10 +166,13 @@ def source_commit(root: Path = SOURCE_ROOT) -> dict:
 
 
 def process_info() -> dict:
-    """Where and with what a run executed: its process, host, CPU, the Python, JAX, jaxlib,
-    NumPy, flax and optax versions, the JAX backend, the source commit (``source_commit``),
-    and (in a Ray worker) its Ray node. In the summary, not the config: a run resumed under
-    a newer JAX is the same experiment; the commit is that of the process that finished it."""
+    """Where and with what a run executed: its process, host, CPU (model, cores, widest
+    vector instruction set), ``XLA_FLAGS``, the Python, JAX, jaxlib, NumPy, flax and optax
+    versions, the JAX backend, the source commit (``source_commit``), and (in a Ray worker)
+    its Ray node. The CPU's instruction set and XLA_FLAGS are there because XLA's float
+    results depend on them: the same config and seed give the same numbers only where these
+    agree. In the summary, not the config: a run resumed under a newer JAX is the same
+    experiment; the commit is that of the process that finished it."""
     versions = {
         name: importlib.metadata.version(name) for name in ("jax", "jaxlib", "numpy", "flax", "optax")
     }
@@ -178,6 +181,8 @@ def process_info() -> dict:
         "host": socket.gethostname(),
         "cpu": cpu_model(),
         "cpu_count": os.cpu_count(),
+        "cpu_isa": cpu_vector_isa(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "python": platform.python_version(),
         "backend": jax.default_backend(),
         **versions,
