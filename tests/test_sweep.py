@@ -273,7 +273,20 @@ def test_the_dry_run_prints_the_wall_time_of_runs_at_once(capsys):
     wall = budget.wall_seconds([1.5 * 3600.0] * len(jobs), 2) / 3600
     assert f"with --jobs 2: {wall:.1f} hours of wall time" in out and "1.50 times as long" in out
     budget.print_estimate(jobs, costs, [0.0] * len(jobs), [0.0] * len(jobs), n_jobs=1)
-    assert "with --jobs" not in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "with --jobs" not in out and "busy" not in out
+
+
+def test_the_dry_run_says_when_it_measured_beside_other_work(capsys):
+    """Its speed and probes are measured here and now: on a busy machine the table says so."""
+    from experiments.sweep import budget
+
+    jobs = build_jobs(load_preset(str(TINY)))
+    costs = [budget.Estimate(1800.0, 3600.0, 7200.0, "committed run")] * len(jobs)
+    budget.print_estimate(jobs, costs, [0.0] * len(jobs), [0.0] * len(jobs), load=2.1)
+    assert "busy while this was measured (load average 2.1 on" in capsys.readouterr().out
+    budget.print_estimate(jobs, costs, [0.0] * len(jobs), [0.0] * len(jobs), load=0.3)
+    assert "busy" not in capsys.readouterr().out
 
 
 def test_default_jobs_follow_the_cores_this_process_may_use(monkeypatch):

@@ -20,6 +20,7 @@ from agents.dqn import replay_capacity
 from dsmc.esr import Run, seed_policy
 from dsmc.smc import DEFAULT_CHUNK
 from experiments.sweep.calibration import Calibration, Estimate, committed_folders
+from experiments.sweep.cores import usable_cores
 from experiments.sweep.errors import SweepError
 from experiments.sweep.executors import _die_with_parent
 from experiments.sweep.folder import RunFolder, SweepFolder
@@ -323,10 +324,14 @@ def print_estimate(
     space: list[float],
     n_jobs: int = 1,
     factor: float = 1.0,
+    load: float = 0.0,
 ) -> None:
     """The grid's table and totals, and with ``n_jobs`` at once the grid's wall time: a
     probed run ``factor`` (``sharing_factor``) times as long as alone, a calibrated one as
-    long as its committed run took (they ran two at once on 2 cores)."""
+    long as its committed run took (they ran two at once on 2 cores). ``load``: the load
+    average before the estimate measured anything; from 0.5 the table says that its
+    speed and probes were measured beside other work (the hours are then those of runs
+    beside it, not of the machine free: docs/measurements.md)."""
     head = f"{'agent':<44} {'map':<16} {'seeds':>5} {'episodes':>9} {'learner GiB':>11} {'states GiB':>10}"
     print(f"{head} {'hours (likely, range)':>24}  basis")
     for job, cost, need, states in zip(jobs, costs, memory, space, strict=True):
@@ -359,6 +364,12 @@ def print_estimate(
         "of its kind, of the map, or uncalibrated: between the probe's and max_steps. Anything else the "
         "machine runs meanwhile slows the runs further)"
     )
+    if load >= 0.5:
+        print(
+            f"the machine was busy while this was measured (load average {load:.1f} on {usable_cores()} cores): "
+            "the speed against the committed runs' machine and any probe include that work, so these "
+            "hours are for runs beside it; run --dry-run with the cores free for the machine's own"
+        )
     largest = max(2 * m + x for m, x in zip(memory, space, strict=True))
     print(
         f"memory of the largest run: {largest / 2**30:.2f} GiB (machine: {physical_memory() / 2**30:.1f} GiB)"

@@ -14,6 +14,7 @@ from dsmc.esr import learner_memory, records_memory
 from experiments import sweep as package
 from experiments.sweep.budget import check_memory, estimate, print_estimate, sharing_factor, space_memory
 from experiments.sweep.calibration import Calibration
+from experiments.sweep.cores import load_average
 from experiments.sweep.errors import SweepError
 from experiments.sweep.executors import LocalExecutor, RayExecutor, default_jobs
 from experiments.sweep.files import config_changes
@@ -142,12 +143,13 @@ def main(argv=None, report: Callable[[Path], Path] | None = None) -> int:
         space = [space_memory(j, args.final_eval) for j in jobs]
         check_memory(jobs, memory, space)
         if args.dry_run:
+            load = load_average()  # before this process measures anything
             costs = estimate(jobs, args.out, args.final_eval, Calibration.here())
             at_once = min(len(jobs), 1 if args.executor == "ray" else args.jobs or default_jobs(len(jobs)))
             probed = [(c, j) for c, j in zip(costs, jobs, strict=True) if c.basis.startswith("probe")]
             costliest = max(probed, key=lambda pair: pair[0].likely)[1] if probed else None
             factor = sharing_factor(costliest, at_once) if at_once > 1 and costliest else 1.0
-            print_estimate(jobs, costs, memory, space, at_once, factor)
+            print_estimate(jobs, costs, memory, space, at_once, factor, load)
             return 0
         check_out(args.out)
         with FolderLock(args.out):

@@ -16,6 +16,15 @@ def usable_cores() -> int:
     return len(affinity(0)) if affinity is not None else (os.cpu_count() or 1)
 
 
+def load_average() -> float:
+    """Processes running or waiting for a core, averaged over the last minute (the OS's
+    load average); 0.0 where the OS keeps none."""
+    try:
+        return os.getloadavg()[0]
+    except (AttributeError, OSError):
+        return 0.0
+
+
 def cpu_model() -> str:
     """The CPU's model name (Linux's /proc/cpuinfo), else the machine type."""
     try:
