@@ -1,6 +1,7 @@
 """The CPU this process runs on: the cores it may use (the one count behind the sweep's
-default ``--jobs`` and the test suite's workers, ``tests/conftest.py``), its model name and
-its widest vector instruction set (both recorded with each run). No JAX here, so that reading it costs nothing at start-up."""
+default ``--jobs`` and the test suite's workers, ``tests/conftest.py``), its load, its model
+name and its widest vector instruction set (both recorded with each run). No JAX here, so
+that reading it costs nothing at start-up."""
 
 from __future__ import annotations
 
@@ -37,7 +38,7 @@ def cpu_model() -> str:
 
 
 # widest first: XLA's CPU code uses the widest the CPU has (capped by XLA_FLAGS'
-# --xla_cpu_max_isa), and its float results depend on it (docs/reproduction.md, "Commands")
+# --xla_cpu_max_isa), and its float results depend on it (docs/reproduction.md, "Same config, same numbers?")
 VECTOR_ISAS = ("avx512f", "avx2", "avx", "sse4_2")
 
 
