@@ -26,15 +26,24 @@ def load_average() -> float:
         return 0.0
 
 
-def cpu_model() -> str:
-    """The CPU's model name (Linux's /proc/cpuinfo), else the machine type."""
+CPUINFO = Path("/proc/cpuinfo")
+
+
+def cpuinfo_field(key: str, cpuinfo: Path = CPUINFO) -> str | None:
+    """The value of the first ``key : value`` line of Linux's ``cpuinfo``; None where there
+    is none or the file cannot be read (another OS)."""
     try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
+        for line in cpuinfo.read_text().splitlines():
+            if line.startswith(key):
                 return line.split(":", 1)[1].strip()
     except OSError:
         pass
-    return platform.machine()
+    return None
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``cpuinfo``), else the machine type."""
+    return cpuinfo_field("model name") or platform.machine()
 
 
 # widest first: XLA's CPU code uses the widest the CPU has (capped by XLA_FLAGS'
@@ -42,14 +51,8 @@ def cpu_model() -> str:
 VECTOR_ISAS = ("avx512f", "avx2", "avx", "sse4_2")
 
 
-def cpu_vector_isa(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
-    """The widest of ``VECTOR_ISAS`` that the CPU's flags (Linux's ``cpuinfo``) list, ""
-    where none is or they cannot be read (another OS, another architecture)."""
-    try:
-        for line in cpuinfo.read_text().splitlines():
-            if line.startswith("flags"):
-                flags = set(line.split(":", 1)[1].split())
-                return next((isa for isa in VECTOR_ISAS if isa in flags), "")
-    except OSError:
-        pass
-    return ""
+def cpu_vector_isa(cpuinfo: Path = CPUINFO) -> str:
+    """The widest of ``VECTOR_ISAS`` that the CPU's flags (``cpuinfo``) list, "" where none
+    is or they cannot be read (another OS, another architecture)."""
+    flags = set((cpuinfo_field("flags", cpuinfo) or "").split())
+    return next((isa for isa in VECTOR_ISAS if isa in flags), "")
