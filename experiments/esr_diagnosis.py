@@ -5,7 +5,7 @@ whether the best came in the last tenth of training (still rising), and how far 
 falls back after it first passed 0.5 (the last tenth's mean, the share of later snapshots
 under a quarter of the optimum):
 
-    python -m experiments.esr_diagnosis results/reproduction [--agents A,B] [--json FILE] [--figure FILE.png]
+    python -m experiments.esr_diagnosis results/reproduction [--agents A,B] [--maps M,N] [--json FILE] [--figure FILE.png]
 
 ``--figure`` draws every seed's snapshots (share of the optimum) per run, with lines at
 0.5 and 0.95 of the optimum. It reads what ``collect`` keeps, so it runs on the committed
@@ -51,9 +51,9 @@ def seed_record(episodes: np.ndarray, grp: np.ndarray, optimum: float) -> dict:
     }
 
 
-def diagnose(folder: Path, agents: list[str] | None = None) -> list[dict]:
-    """One record per finished run of ``folder`` (of the agent types ``agents``, default
-    all) that keeps its curves: agent, map, noise, optimum, each seed's ``seed_record``,
+def diagnose(folder: Path, agents: list[str] | None = None, maps: list[str] | None = None) -> list[dict]:
+    """One record per finished run of ``folder`` (of the agent types ``agents`` on the maps
+    ``maps``, default all) that keeps its curves: agent, map, noise, optimum, each seed's ``seed_record``,
     the seeds' numbers and its snapshots' shares of the optimum (``shares`` [T, S] at
     ``snapshot_episodes``); a run with ``snapshot_average`` k > 1 gives two, each
     snapshot's own (``snapshot_average`` 1) and the averaged ones (k)."""
@@ -65,7 +65,9 @@ def diagnose(folder: Path, agents: list[str] | None = None) -> list[dict]:
         optimum = float(row.get("optimal_initial_grp", float("nan")))
         if curves is None or "snapshot_initial_grp" not in curves or not optimum > 0:
             continue
-        if agents is not None and row["agent"] not in agents:
+        if (agents is not None and row["agent"] not in agents) or (
+            maps is not None and row["map"] not in maps
+        ):
             continue
         episodes = np.asarray(curves["snapshot_episode"])
         first = int((run.stored_config() or {}).get("first_seed", 0))  # no config: seeds from 0
@@ -82,6 +84,7 @@ def diagnose(folder: Path, agents: list[str] | None = None) -> list[dict]:
                         "snapshot_episodes": episodes.tolist(), "shares": (grp / optimum).round(4).tolist()})  # fmt: skip
     if not out:
         which = "" if agents is None else f" of the agent types {', '.join(agents)}"
+        which += "" if maps is None else f" on the maps {', '.join(maps)}"
         raise SweepError(f"{folder} holds no finished run{which} with its curves and optimum")
     return out
 
@@ -179,6 +182,7 @@ def main(argv=None) -> int:
         "folders", nargs="+", type=Path, help="results folders (a sweep's --out, or a kept one)"
     )
     parser.add_argument("--agents", help="comma-separated agent types: only their runs (default: all)")
+    parser.add_argument("--maps", help="comma-separated map names: only their runs (default: all)")
     parser.add_argument("--json", type=Path, help="also write the records to this file")
     parser.add_argument(
         "--figure", type=Path, help="also draw every seed of every run into this .png (and .pdf)"
@@ -187,8 +191,11 @@ def main(argv=None) -> int:
     check_json_target(args.json)
     if args.figure is not None and (args.figure.suffix != ".png" or not args.figure.parent.is_dir()):
         raise SweepError(f"--figure {args.figure}: a .png file in an existing folder")
-    agents = None if args.agents is None else [a.strip() for a in args.agents.split(",")]
-    records = [r for folder in args.folders for r in diagnose(folder, agents)]
+    agents, maps = (
+        [a.strip() for a in names.split(",")] if names is not None else None
+        for names in (args.agents, args.maps)
+    )
+    records = [r for folder in args.folders for r in diagnose(folder, agents, maps)]
     print(table(records))
     if any(r.get("method") in ("eidp", "eprp") for r in records):
         print()

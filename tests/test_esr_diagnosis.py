@@ -69,6 +69,14 @@ def test_agents_pick_runs_and_the_figure_draws_every_seed(tmp_path):
     assert picture.stat().st_size > 0 and picture.with_suffix(".pdf").stat().st_size > 0
     missing = sweep_main(str(tmp_path / "kept"), "--agents", "PPO", command=main)
     assert missing.returncode == 2 and "no finished run of the agent types PPO" in missing.stderr
+    other_map = sweep_main(
+        str(tmp_path / "kept"), "--agents", "EIDP", "--maps", "river-deadend", command=main
+    )
+    assert (
+        other_map.returncode == 2 and "of the agent types EIDP on the maps river-deadend" in other_map.stderr
+    )
+    on_maze = sweep_main(str(tmp_path / "kept"), "--maps", "maze", "--json", str(out), command=main)
+    assert on_maze.returncode == 0 and {r["agent"] for r in json.loads(out.read_text())} == {"EIDP", "DQN"}
     bad = sweep_main(str(tmp_path / "kept"), "--figure", str(tmp_path / "seeds.jpg"), command=main)
     assert bad.returncode == 2 and "--figure" in bad.stderr and not (tmp_path / "seeds.jpg").exists()
 
