@@ -1,5 +1,5 @@
-"""The README's figures come from committed files: its images exist, and the quick sweep's
-numbers it quotes are those of the kept run (``results/quick``)."""
+"""The README's figures come from committed files: its images and those of the docs pages
+exist, and the quick sweep's numbers it quotes are those of the kept run (``results/quick``)."""
 
 import json
 import re
@@ -14,6 +14,15 @@ def test_every_image_and_link_of_the_readme_is_in_the_repository():
     local = [t for t in targets if not re.match(r"[a-z]+://", t)]
     assert local, "the README links nothing"
     missing = [t for t in local if not (ROOT / t).exists()]
+    assert not missing, missing
+
+
+def test_every_image_and_link_of_the_docs_pages_is_in_the_repository():
+    missing = []
+    for page in sorted((ROOT / "docs").glob("*.md")):
+        targets = re.findall(r"\]\(([^)#]+)\)", page.read_text())
+        local = [t for t in targets if not re.match(r"[a-z]+://", t)]
+        missing += [f"{page.name}: {t}" for t in local if not (page.parent / t).exists()]
     assert not missing, missing
 
 
