@@ -9,20 +9,25 @@ ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
 
 
+def local_links(text: str) -> list[str]:
+    """The targets of a markdown page's images and links that are paths, not addresses."""
+    return [t for t in re.findall(r"\]\(([^)#]+)\)", text) if not re.match(r"[a-z]+://", t)]
+
+
 def test_every_image_and_link_of_the_readme_is_in_the_repository():
-    targets = re.findall(r"\]\(([^)#]+)\)", README)
-    local = [t for t in targets if not re.match(r"[a-z]+://", t)]
+    local = local_links(README)
     assert local, "the README links nothing"
     missing = [t for t in local if not (ROOT / t).exists()]
     assert not missing, missing
 
 
 def test_every_image_and_link_of_the_docs_pages_is_in_the_repository():
-    missing = []
-    for page in sorted((ROOT / "docs").glob("*.md")):
-        targets = re.findall(r"\]\(([^)#]+)\)", page.read_text())
-        local = [t for t in targets if not re.match(r"[a-z]+://", t)]
-        missing += [f"{page.name}: {t}" for t in local if not (page.parent / t).exists()]
+    missing = [
+        f"{page.name}: {t}"
+        for page in sorted((ROOT / "docs").glob("*.md"))
+        for t in local_links(page.read_text())
+        if not (page.parent / t).exists()
+    ]
     assert not missing, missing
 
 
